@@ -1,0 +1,1 @@
+"""aatrack's dataset builder: stages that turn AU-AIR-format input into AU-AIR-Track artifacts."""

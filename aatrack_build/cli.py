@@ -1,0 +1,120 @@
+"""The ``aatrack`` command line: a thin layer over the library."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from aatrack_core import manifest as mf
+from aatrack_core.errors import AatrackError
+from aatrack_core.ui import console, out
+
+app = typer.Typer(
+    name="aatrack",
+    help="Build AU-AIR-Track style datasets (tracks, SfM, ground plane, depth maps) and track objects in them.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+RootOpt = Annotated[Optional[Path], typer.Option("--root", help="Build folder (default: ./build, or $AATRACK_BUILD).")]
+SeqArg = Annotated[list[str], typer.Argument(help="Sequence names from data_manifests/ (or manifest paths); 'all' for every non-template manifest.")]
+
+
+def _root(root: Optional[Path]) -> Optional[Path]:
+    if root is not None:
+        return root
+    env = os.environ.get("AATRACK_BUILD")
+    return Path(env) if env else None
+
+
+def _manifests(seqs: list[str]) -> list[mf.Manifest]:
+    if seqs == ["all"]:
+        return mf.all_manifests()
+    return [mf.load(s) for s in seqs]
+
+
+def _pipeline(m: mf.Manifest, root):
+    from .pipeline import Pipeline
+
+    return Pipeline(m, _root(root))
+
+
+@app.command(epilog="Example: aatrack build seq0 seq1   |   aatrack build tiny --until ingest --force ingest")
+def build(
+    seqs: SeqArg,
+    until: Annotated[Optional[str], typer.Option(help="Last stage to run (default: every available stage).")] = None,
+    force: Annotated[Optional[str], typer.Option(help="Rerun this stage and everything downstream of it.")] = None,
+    root: RootOpt = None,
+):
+    """Run every stage that is missing or stale (skips fresh ones)."""
+    for m in _manifests(seqs):
+        _pipeline(m, root).run(until=until, force=force)
+
+
+@app.command("build-depth", epilog="Example: aatrack build-depth seq1")
+def build_depth(seqs: SeqArg, force: Annotated[Optional[str], typer.Option(help="Rerun this stage and downstream.")] = None,
+                root: RootOpt = None):
+    """Bake depth maps, running whatever upstream stage is missing or stale."""
+    for m in _manifests(seqs):
+        _pipeline(m, root).run(until="depth", force=force)
+
+
+@app.command(epilog="Example: aatrack status seq0   |   aatrack status tiny --verify")
+def status(seqs: SeqArg, verify: Annotated[bool, typer.Option(help="Re-read every output to check its checksum.")] = False,
+           root: RootOpt = None):
+    """Show each stage as fresh, stale, missing or unavailable, and why."""
+    from rich.table import Table
+
+    colours = {"fresh": "green", "stale": "yellow", "missing": "red", "unavailable": "dim"}
+    for m in _manifests(seqs):
+        p = _pipeline(m, root)
+        t = Table(title=f"{m.name}  ({p.layout.dir})", title_justify="left")
+        t.add_column("stage")
+        t.add_column("status")
+        t.add_column("why")
+        for s in p.status(verify=verify):
+            c = colours.get(s.status, "white")
+            t.add_row(s.stage, f"[{c}]{s.status}[/]", s.reason)
+        out.print(t)
+
+
+@app.command("manifests", epilog="Example: aatrack manifests")
+def list_manifests():
+    """List the sequence manifests in data_manifests/."""
+    for m in mf.all_manifests(include_templates=True):
+        tag = " (template: fill in your AU-AIR paths)" if m.template else ""
+        out.print(f"{m.name:14s} {m.source.kind:6s} {m.description}{tag}")
+
+
+def main() -> None:
+    debug = "--debug" in sys.argv
+    if debug:
+        sys.argv.remove("--debug")
+    try:
+        app(standalone_mode=False)
+    except AatrackError as e:
+        if debug:
+            raise
+        console.print(f"[red]Error:[/] {e}", soft_wrap=True)
+        sys.exit(1)
+    except (typer.Abort, KeyboardInterrupt):
+        console.print("Aborted.")
+        sys.exit(130)
+    except Exception as e:  # click usage errors
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            sys.exit(e.exit_code)
+        if isinstance(e, click.exceptions.Exit):
+            sys.exit(e.exit_code)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""aatrack's tracker: reads built artifacts only (never imports aatrack_build)."""
