@@ -66,12 +66,33 @@ def resolve(name_or_path: str) -> Path:
     return cand
 
 
-def load(name_or_path: str) -> Manifest:
-    path = resolve(name_or_path)
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read(path: Path, seen: tuple = ()) -> dict:
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    if "extends" in raw:
+        parent = resolve(raw.pop("extends"))
+        if parent in seen:
+            raise ConfigError(f"{path}: 'extends' loops back to {parent}")
+        base = _read(parent, seen + (path,))
+        base.pop("name", None)
+        base.pop("description", None)
+        raw = _merge(base, raw)
+    return raw
+
+
+def load(name_or_path: str) -> Manifest:
+    """Read a manifest; ``extends = "other"`` starts from another manifest's tables."""
+    path = resolve(name_or_path)
+    raw = _read(path)
     allowed = {"name", "description", "source", "sample_rate_hz", "expected", "synth", "stages", "template"}
     for k in raw:
         if k not in allowed:
