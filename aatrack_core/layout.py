@@ -54,7 +54,13 @@ class Layout:
         return self.dir / "sfm"
 
     @property
+    def poses_sfm(self) -> Path:
+        """Poses in the SfM model's arbitrary frame."""
+        return self.sfm / "poses_sfm.parquet"
+
+    @property
     def poses(self) -> Path:
+        """Poses in the metric ground frame (written by the cloud stage)."""
         return self.dir / "poses.parquet"
 
     # cloud

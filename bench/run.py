@@ -48,6 +48,35 @@ def ingest_auair_sample() -> dict:
     return {"records": 80, "median_s": round(t, 4), "records_per_s": round(80 / t, 1)}
 
 
+@bench
+def synth_render() -> dict:
+    """Rendering one generated frame (ray casting, shading, masks, truth rows, JPEG) at the default size and at 1920x1080."""
+    import dataclasses
+
+    import numpy as np
+
+    from aatrack_build import synth
+    from aatrack_build.synth import render
+
+    out = {}
+    for w, h in ((960, 540), (1920, 1080)):
+        cfg = dataclasses.replace(synth.Config(), frames=12, width=w, height=h)
+        world = synth.World(cfg)
+        r = render.Renderer(world.K, w, h, world.texture(), cfg.scene_extent_m, cfg.texture_res_m, world.trees,
+                            world.buildings, 4 * cfg.scene_extent_m, world.detail)
+        with tempfile.TemporaryDirectory() as d:
+            ts = []
+            for i in range(8):
+                t0 = time.perf_counter()
+                synth.render_frame(world, r, i, Path(d))
+                ts.append(time.perf_counter() - t0)
+        med = statistics.median(ts[1:])
+        out[f"{w}x{h}_s_per_frame"] = round(med, 3)
+        out[f"{w}x{h}_frames_per_s"] = round(1 / med, 2)
+    out["note"] = "one process; `synth` renders with one process per core (2 here) for long sequences"
+    return out
+
+
 def main(argv: list[str]) -> None:
     names = argv or list(BENCHES)
     OUT.mkdir(parents=True, exist_ok=True)

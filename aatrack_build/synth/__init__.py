@@ -13,6 +13,8 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
+import multiprocessing as mp
+import os
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -51,13 +53,13 @@ class Config:
     """Fraction of vehicles that stop at the yield line even when the ring is free."""
     parked: int = 10
     """Parked look-alike cars (distractors)."""
-    orbit_radius_m: float = 18.0
+    orbit_radius_m: float = 24.0
     """Mean horizontal distance of the drone from the roundabout centre."""
     orbit_start_deg: float = 30.0
     orbit_arc_deg: float = 100.0
     """How far the drone circles round the roundabout over the sequence."""
-    altitude_min_m: float = 17.0
-    altitude_max_m: float = 25.0
+    altitude_min_m: float = 20.0
+    altitude_max_m: float = 28.0
     drift_m: float = 12.0
     """How far the orbit's centre drifts over the sequence."""
     wander_m: float = 4.0
@@ -85,6 +87,9 @@ class Config:
     """Standard deviation of box-edge jitter, as a fraction of the box size."""
     truth_depth_stride: int = 2
     """Truth depth is stored at 1/stride resolution (float16)."""
+    workers: int = 0
+    """Rendering processes; 0 = one per core (at most 2) for long sequences, 1 for short ones.
+    The output does not depend on it."""
 
     @property
     def focal(self) -> float:
@@ -216,12 +221,36 @@ def render_frame(world: World, renderer, i: int, work: Path) -> None:
     (work / f".{i:06d}.json.tmp").replace(work / f"{i:06d}.json")  # last: marks the frame complete
 
 
+_W: dict = {}
+
+
+def _init_worker(cfg: Config, work: str, world: World | None = None) -> None:
+    from . import render
+
+    world = world or World(cfg)
+    tex = np.load(Path(work) / "texture.npy")
+    _W["world"] = world
+    _W["work"] = Path(work)
+    _W["renderer"] = render.Renderer(world.K, cfg.width, cfg.height, tex, cfg.scene_extent_m, cfg.texture_res_m,
+                                     world.trees, world.buildings, 4 * cfg.scene_extent_m, world.detail)
+
+
+def _render_one(i: int) -> None:
+    render_frame(_W["world"], _W["renderer"], i, _W["work"])
+
+
+def _render_many(idx: list[int]) -> int:
+    for i in idx:
+        _render_one(i)
+    return len(idx)
+
+
 def _frame_done(work: Path, i: int) -> bool:
     return all((work / f"{i:06d}{ext}").exists() for ext in (".json", ".jpg", ".npz"))
 
 
 def run(cfg: Config, layout: Layout, manifest) -> Path:
-    from . import pictures, render
+    from . import pictures
     from .scene import scene_trimesh
 
     work = layout.work("synth")
@@ -237,10 +266,22 @@ def run(cfg: Config, layout: Layout, manifest) -> Path:
     if len(todo) < cfg.frames:
         info(f"  resuming: {cfg.frames - len(todo)} of {cfg.frames} frames already rendered")
     if todo:
-        renderer = render.Renderer(world.K, cfg.width, cfg.height, world.texture(), cfg.scene_extent_m,
-                                   cfg.texture_res_m, world.trees, world.buildings, 4 * cfg.scene_extent_m, world.detail)
-        for i in progress(todo, f"rendering {manifest.name}"):
-            render_frame(world, renderer, i, work)
+        tex_path = work / "texture.npy"
+        if not tex_path.exists():
+            np.save(work / ".texture.tmp.npy", world.texture())
+            (work / ".texture.tmp.npy").replace(tex_path)
+        workers = cfg.workers or (min(2, os.cpu_count() or 1) if len(todo) >= 150 else 1)
+        if workers == 1:
+            _init_worker(cfg, str(work), world)
+            for i in progress(todo, f"rendering {manifest.name}"):
+                _render_one(i)
+        else:
+            ctx = mp.get_context("spawn")
+            chunks = [todo[k:k + 8] for k in range(0, len(todo), 8)]
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg, str(work))) as pool:
+                for _ in progress(pool.imap_unordered(_render_many, chunks), f"rendering {manifest.name} ({workers} processes)",
+                                  total=len(chunks)):
+                    pass
 
     # assemble source/ and truth/ under temporary names, then publish
     src_tmp, truth_tmp = layout.dir / ".source.tmp", layout.dir / ".truth.tmp"

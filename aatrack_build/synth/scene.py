@@ -44,7 +44,7 @@ def make_layout(rng: np.random.Generator, extent: float) -> Layout2D:
     arms = (base + np.arange(4) * np.pi / 2 + rng.uniform(-0.15, 0.15, 4)) % (2 * np.pi)
     lay = Layout2D(arm_angles=arms)
     # central tree: the main occluder, plus a few bushes on the island
-    lay.trees.append((0.0, 0.0, 6.5, 7.5))
+    lay.trees.append((0.0, 0.0, 5.5, 6.8))
     for a in rng.uniform(0, 2 * np.pi, 3):
         lay.trees.append((5.5 * np.cos(a), 5.5 * np.sin(a), 2.2, 2.6))
     # roadside trees along every arm, canopies reaching over the lanes
@@ -74,12 +74,13 @@ def make_layout(rng: np.random.Generator, extent: float) -> Layout2D:
             c = rr * unit(mid + rng.uniform(-0.25, 0.25))
             sx, sy = rng.uniform(10, 22), rng.uniform(10, 18)
             lay.buildings.append((c[0], c[1], sx, sy, mid + rng.uniform(-0.2, 0.2), rng.uniform(6, 15)))
-    # a row of parking bays beside one arm (parked cars are distractors)
-    a = arms[int(rng.integers(4))]
-    u, p = unit(a), perp_right(unit(a))
-    for i in range(14):
-        xy = (RING_OUTER + 14 + i * 2.8) * u + (ARM_HALF + SIDEWALK + 3.2) * p
-        lay.parking.append((xy[0], xy[1], a + np.pi / 2))
+    # rows of parking bays beside two arms, close to the ring (parked cars are distractors)
+    for k, a in enumerate(arms[rng.permutation(4)[:2]]):
+        u, p = unit(a), perp_right(unit(a))
+        side = 1 if k == 0 else -1
+        for i in range(10):
+            xy = (RING_OUTER + 7 + i * 2.8) * u + side * (ARM_HALF + SIDEWALK + 3.2) * p
+            lay.parking.append((xy[0], xy[1], a + np.pi / 2))
     return lay
 
 

@@ -1,0 +1,170 @@
+"""The one module that speaks pycolmap: a few small verbs (database, extract, match, map, read)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+
+@contextlib.contextmanager
+def log_to(folder: Path):
+    """Send COLMAP's own log to files in ``folder`` instead of the terminal."""
+    folder.mkdir(parents=True, exist_ok=True)
+    old = (pycolmap.logging.logtostderr, pycolmap.logging.alsologtostderr, pycolmap.logging.minloglevel)
+    pycolmap.logging.logtostderr = False
+    pycolmap.logging.alsologtostderr = False
+    pycolmap.logging.minloglevel = 0
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(folder / "colmap.INFO."))
+    pycolmap.logging.set_log_destination(pycolmap.logging.WARNING, str(folder / "colmap.WARNING."))
+    try:
+        yield
+    finally:
+        pycolmap.logging.logtostderr, pycolmap.logging.alsologtostderr, pycolmap.logging.minloglevel = old
+
+
+def _reader(camera_model: str, camera_params: list[float]) -> pycolmap.ImageReaderOptions:
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model
+    reader.camera_params = ",".join(f"{p:.6f}" for p in camera_params)
+    return reader
+
+
+def import_images(db: Path, image_dir: Path, names: list[str], camera_model: str, camera_params: list[float]) -> None:
+    """Create the database and register the images in the given order with one shared camera.
+
+    Sequential matching pairs follow database image ids, and extraction threads
+    finish out of order, so the ids are fixed here first.
+    """
+    with pycolmap.Database.open(str(db)):
+        pass
+    pycolmap.import_images(db, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=names,
+                           options=_reader(camera_model, camera_params))
+
+
+def extract(db: Path, image_dir: Path, names: list[str], camera_model: str, camera_params: list[float],
+            max_features: int, threads: int) -> None:
+    """SIFT on the CPU for images already in the database (see import_images)."""
+    reader = _reader(camera_model, camera_params)
+    ex = pycolmap.FeatureExtractionOptions()
+    ex.num_threads = threads
+    ex.use_gpu = False
+    ex.sift.max_num_features = max_features
+    pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=ex, device=pycolmap.Device.cpu)
+
+
+def image_names_in_db(db: Path) -> list[str]:
+    if not db.exists():
+        return []
+    with pycolmap.Database.open(str(db)) as d:
+        return [im.name for im in sorted(d.read_all_images(), key=lambda i: i.image_id)]
+
+
+def match_sequential(db: Path, overlap: int, threads: int, quadratic: bool = False) -> None:
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = threads
+    mo.use_gpu = False
+    po = pycolmap.SequentialPairingOptions()
+    po.overlap = overlap
+    po.quadratic_overlap = quadratic
+    po.loop_detection = False
+    pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+
+
+def match_exhaustive(db: Path, threads: int) -> None:
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = threads
+    mo.use_gpu = False
+    pycolmap.match_exhaustive(db, matching_options=mo, device=pycolmap.Device.cpu)
+
+
+@dataclass(frozen=True)
+class MapOptions:
+    threads: int = 2
+    refine_focal: bool = False
+    refine_principal_point: bool = False
+    seed: int = 0
+    global_ba_ratio: float = 1.1
+    global_ba_iterations: int = 50
+    defaults: bool = False
+
+
+def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_image=None) -> dict[int, pycolmap.Reconstruction]:
+    o = pycolmap.IncrementalPipelineOptions()
+    if not opt.defaults:
+        o.num_threads = opt.threads
+        o.ba_refine_focal_length = opt.refine_focal
+        o.ba_refine_principal_point = opt.refine_principal_point
+        o.ba_refine_extra_params = False
+        o.random_seed = opt.seed
+        o.ba_global_frames_ratio = opt.global_ba_ratio
+        o.ba_global_points_ratio = opt.global_ba_ratio
+        o.ba_global_max_num_iterations = opt.global_ba_iterations
+        o.extract_colors = True
+    else:
+        o.num_threads = opt.threads
+    out.mkdir(parents=True, exist_ok=True)
+    return pycolmap.incremental_mapping(db, image_dir, out, options=o, next_image_callback=on_image)
+
+
+def largest(models: dict[int, pycolmap.Reconstruction]) -> tuple[pycolmap.Reconstruction | None, list[int]]:
+    """The model with the most registered images, and the sizes of the others."""
+    if not models:
+        return None, []
+    ranked = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    return ranked[0], [r.num_reg_images() for r in ranked[1:]]
+
+
+def write_model(rec: pycolmap.Reconstruction, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(folder))
+
+
+def read_model(folder: Path) -> pycolmap.Reconstruction:
+    return pycolmap.Reconstruction(str(folder))
+
+
+def poses(rec: pycolmap.Reconstruction) -> dict[str, dict]:
+    """Per registered image name: qvec (w,x,y,z), tvec, centre, camera params, observations, mean reprojection error."""
+    out = {}
+    errs: dict[int, list[float]] = {}
+    for pid, p in rec.points3D.items():
+        for el in p.track.elements:
+            errs.setdefault(el.image_id, []).append(p.error)
+    for iid, im in rec.images.items():
+        if not im.has_pose:
+            continue
+        T = im.cam_from_world()
+        x, y, z, w = T.rotation.quat
+        cam = rec.cameras[im.camera_id]
+        out[im.name] = {
+            "qvec": np.array([w, x, y, z]), "tvec": np.asarray(T.translation, float),
+            "centre": np.asarray(im.projection_center(), float), "model": cam.model.name,
+            "params": np.asarray(cam.params, float), "width": cam.width, "height": cam.height,
+            "observations": int(im.num_points3D), "error": float(np.mean(errs.get(iid, [np.nan]))),
+        }
+    return out
+
+
+def points(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    ids = np.array(sorted(rec.points3D), dtype=np.int64)
+    P = [rec.points3D[i] for i in ids]
+    return {
+        "point_id": ids,
+        "xyz": np.array([p.xyz for p in P], float).reshape(-1, 3),
+        "rgb": np.array([p.color for p in P], np.uint8).reshape(-1, 3),
+        "error": np.array([p.error for p in P], float),
+        "track_length": np.array([p.track.length() for p in P], np.int32),
+    }
+
+
+def version() -> str:
+    return f"pycolmap {pycolmap.__version__}"
+
+
+__all__ = ["os"]

@@ -1,0 +1,201 @@
+"""Stage ``sfm``: pycolmap structure from motion on the sequence's frames.
+
+CPU SIFT with one shared camera (a focal-length prior from the camera's field
+of view), sequential matching in frame order, incremental mapping; the largest
+model is kept and the others are reported. Outputs: the sparse model in
+COLMAP's binary files (``sfm/model/``), ``sfm/poses_sfm.parquet`` and
+``sfm/report.json``; COLMAP's own log goes to ``sfm/log/``. A killed run
+resumes after the last finished phase (features, matches).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aatrack_core import manifest as mf
+from aatrack_core import schema
+from aatrack_core.errors import StageError
+from aatrack_core.fsutil import atomic_write_text, publish, remove
+from aatrack_core.layout import Layout
+from aatrack_core.ui import info, progress
+
+CODE = ("aatrack_build.colmap",)
+
+
+@dataclass(frozen=True)
+class Config:
+    hfov_deg: float = 79.6
+    """Horizontal field of view of the camera; gives the focal-length prior (Bebop 2 video: about 80 degrees)."""
+    camera_model: str = "SIMPLE_PINHOLE"
+    """COLMAP camera model shared by all frames."""
+    refine_focal: bool = False
+    """Let bundle adjustment move the focal length (weakly constrained on flat, oblique scenes)."""
+    max_features: int = 4096
+    """SIFT features per image."""
+    overlap: int = 8
+    """Sequential matching: each frame is matched with the next `overlap` frames."""
+    quadratic_overlap: bool = True
+    """Also match frames 2^k apart (helps close small loops and bridge weak frames)."""
+    threads: int = 2
+    global_ba_ratio: float = 1.2
+    """Run global bundle adjustment when the model grew by this factor (COLMAP default 1.1)."""
+    global_ba_iterations: int = 30
+    seed: int = 0
+    min_registered_fraction: float = 0.9
+    """Fail the stage when fewer frames than this fraction are registered."""
+    max_reproj_error_px: float = 2.0
+    """Fail the stage when the model's mean reprojection error exceeds this."""
+
+
+def outputs(layout: Layout) -> list[Path]:
+    return [layout.sfm / "model", layout.poses_sfm, layout.sfm / "report.json"]
+
+
+def camera_params(cfg: Config, width: int, height: int) -> list[float]:
+    f = (width / 2) / np.tan(np.deg2rad(cfg.hfov_deg) / 2)
+    if cfg.camera_model == "SIMPLE_PINHOLE":
+        return [f, width / 2, height / 2]
+    if cfg.camera_model == "PINHOLE":
+        return [f, f, width / 2, height / 2]
+    if cfg.camera_model == "SIMPLE_RADIAL":
+        return [f, width / 2, height / 2, 0.0]
+    raise StageError(f"camera_model {cfg.camera_model!r} not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL)")
+
+
+def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
+    from . import colmap
+
+    frames = schema.read_parquet(layout.frames, "frames").to_pydict()
+    names = frames["image_name"]
+    _, image_dir = mf.input_paths(m, layout)
+    W, H = frames["width"][0], frames["height"][0]
+    if len(set(zip(frames["width"], frames["height"]))) > 1:
+        raise StageError(f"{layout.frames}: frames of different sizes; one shared camera needs one size")
+    if len(names) < 3:
+        raise StageError(f"{layout.frames}: {len(names)} frame(s) is too short to reconstruct (need at least 3)")
+
+    work = layout.work("sfm")
+    key = json.dumps({"cfg": asdict(cfg), "names": names, "frames_sha": _sha(layout.frames)}, sort_keys=True)
+    if work.exists() and (work / "key.json").exists() and (work / "key.json").read_text() != key:
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "key.json").write_text(key)
+    db = work / "database.db"
+    phases = json.loads((work / "phases.json").read_text()) if (work / "phases.json").exists() else {}
+    timing = phases.get("timing", {})
+    log = work / "log"
+
+    with colmap.log_to(log):
+        if "extract" not in phases:
+            remove(db)
+            t0 = time.time()
+            params = camera_params(cfg, W, H)
+            colmap.import_images(db, image_dir, names, cfg.camera_model, params)
+            chunk = 25
+            for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
+                colmap.extract(db, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features, cfg.threads)
+            got = colmap.image_names_in_db(db)
+            if got != names:
+                raise StageError(f"{db}: images were imported out of frame order; sequential matching needs frame order")
+            timing["extract_s"] = time.time() - t0
+            phases.update(extract=True, timing=timing)
+            atomic_write_text(work / "phases.json", json.dumps(phases))
+        if "match" not in phases:
+            t0 = time.time()
+            info("  sfm: sequential matching ...")
+            colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
+            timing["match_s"] = time.time() - t0
+            phases.update(match=True, timing=timing)
+            atomic_write_text(work / "phases.json", json.dumps(phases))
+        t0 = time.time()
+        maps = work / "maps"
+        remove(maps)
+        bar = iter(progress(range(len(names)), "sfm: registering frames"))
+        next(bar, None)
+        models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
+            threads=cfg.threads, refine_focal=cfg.refine_focal, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
+            global_ba_iterations=cfg.global_ba_iterations), on_image=lambda: next(bar, None))
+        for _ in bar:
+            pass
+        timing["map_s"] = time.time() - t0
+
+    rec, others = colmap.largest(models)
+    if rec is None:
+        raise StageError(f"sfm found no model for {m.name} ({len(names)} frames): too little overlap or texture; "
+                         f"try a larger overlap, more features (max_features), or check the frames. COLMAP log: {log}")
+    ps = colmap.poses(rec)
+    reg = [n in ps for n in names]
+    frac = float(np.mean(reg))
+    err = float(rec.compute_mean_reprojection_error())
+    report = {
+        "pycolmap": colmap.version(), "frames": len(names), "registered": int(sum(reg)), "registered_fraction": frac,
+        "unregistered_frames": [i for i, r in enumerate(reg) if not r], "other_models": others,
+        "points": int(rec.num_points3D()), "mean_reproj_error_px": err,
+        "mean_track_length": float(rec.compute_mean_track_length()),
+        "camera": {"model": next(iter(rec.cameras.values())).model.name,
+                   "params": list(map(float, next(iter(rec.cameras.values())).params))},
+        "focal_prior_px": camera_params(cfg, W, H)[0],
+        "timing_s": {k: round(v, 2) for k, v in timing.items()},
+        "s_per_frame": {k.replace("_s", ""): round(v / len(names), 4) for k, v in timing.items()},
+    }
+    if frac < cfg.min_registered_fraction:
+        raise StageError(f"sfm registered {sum(reg)}/{len(names)} frames ({100 * frac:.1f} % < "
+                         f"{100 * cfg.min_registered_fraction:.0f} %); other models: {others}. Unregistered: "
+                         f"{_ranges(report['unregistered_frames'])}. Try overlap > {cfg.overlap}, more features, "
+                         f"or a better hfov_deg. COLMAP log: {log}")
+    if not np.isfinite(err) or err > cfg.max_reproj_error_px:
+        raise StageError(f"sfm model's mean reprojection error {err:.2f} px > {cfg.max_reproj_error_px} px: "
+                         f"the model is broken; check hfov_deg and camera_model")
+    tmp = layout.dir / ".sfm.tmp"
+    remove(tmp)
+    colmap.write_model(rec, tmp / "model")
+    shutil.copytree(log, tmp / "log")
+    nan3, nan4 = [np.nan] * 3, [np.nan] * 4
+    rows = [ps.get(n) for n in names]
+    fx = [r["params"][0] if r else np.nan for r in rows]
+    fy = [(r["params"][1] if r["model"] == "PINHOLE" else r["params"][0]) if r else np.nan for r in rows]
+    cxi = 2 if rows and rows[0] and rows[0]["model"] == "PINHOLE" else 1
+    schema.write_parquet({
+        "frame": frames["frame"], "image_name": names, "registered": reg,
+        "qvec": np.array([r["qvec"] if r else nan4 for r in rows]), "tvec": np.array([r["tvec"] if r else nan3 for r in rows]),
+        "centre": np.array([r["centre"] if r else nan3 for r in rows]), "fx": fx, "fy": fy,
+        "cx": [r["params"][cxi] if r else np.nan for r in rows], "cy": [r["params"][cxi + 1] if r else np.nan for r in rows],
+        "observations": [r["observations"] if r else 0 for r in rows],
+        "reproj_error": [r["error"] if r else np.nan for r in rows],
+    }, "poses", tmp / "poses_sfm.parquet")
+    atomic_write_text(tmp / "report.json", json.dumps(report, indent=2))
+    publish(tmp, layout.sfm)
+    shutil.rmtree(work, ignore_errors=True)
+    msg = f"  registered {sum(reg)}/{len(names)} frames, {report['points']} points, {err:.2f} px"
+    if others:
+        msg += f"; {len(others)} smaller model(s) dropped: {others}"
+    if not all(reg):
+        msg += f"; unregistered frames: {_ranges(report['unregistered_frames'])}"
+    info(msg)
+    return layout.sfm
+
+
+def _ranges(ix: list[int]) -> str:
+    if not ix:
+        return "none"
+    out, start, prev = [], ix[0], ix[0]
+    for i in ix[1:] + [None]:
+        if i is not None and i == prev + 1:
+            prev = i
+            continue
+        out.append(f"{start}" if start == prev else f"{start}-{prev}")
+        if i is not None:
+            start = prev = i
+    return ", ".join(out)
+
+
+def _sha(p: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(p.read_bytes()).hexdigest()
