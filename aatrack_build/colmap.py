@@ -47,13 +47,14 @@ def import_images(db: Path, image_dir: Path, names: list[str], camera_model: str
 
 
 def extract(db: Path, image_dir: Path, names: list[str], camera_model: str, camera_params: list[float],
-            max_features: int, threads: int) -> None:
+            max_features: int, threads: int, first_octave: int = -1) -> None:
     """SIFT on the CPU for images already in the database (see import_images)."""
     reader = _reader(camera_model, camera_params)
     ex = pycolmap.FeatureExtractionOptions()
     ex.num_threads = threads
     ex.use_gpu = False
     ex.sift.max_num_features = max_features
+    ex.sift.first_octave = first_octave
     pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=ex, device=pycolmap.Device.cpu)
 

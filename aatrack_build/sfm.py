@@ -38,6 +38,8 @@ class Config:
     """Let bundle adjustment move the focal length (weakly constrained on flat, oblique scenes)."""
     max_features: int = 4096
     """SIFT features per image."""
+    first_octave: int = 0
+    """SIFT's first octave; COLMAP's default -1 doubles the image first (about 3x slower, for small images)."""
     overlap: int = 8
     """Sequential matching: each frame is matched with the next `overlap` frames."""
     quadratic_overlap: bool = True
@@ -99,7 +101,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             colmap.import_images(db, image_dir, names, cfg.camera_model, params)
             chunk = 25
             for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
-                colmap.extract(db, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features, cfg.threads)
+                colmap.extract(db, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features, cfg.threads,
+                               cfg.first_octave)
             got = colmap.image_names_in_db(db)
             if got != names:
                 raise StageError(f"{db}: images were imported out of frame order; sequential matching needs frame order")

@@ -1,0 +1,204 @@
+"""Stage ``cloud``: filter the SfM cloud, fit the ground plane, give the scene metric scale and a ground frame.
+
+Order (SPEC §3): drop points near any camera centre (threshold relative to
+the flight height), then statistical outliers (10 neighbours, keep mean
+neighbour distances inside d_avg ± σ_lim with σ_lim = k·std), fit the ground
+plane with RANSAC, drop points below it. Then scale from camera height above
+the plane against AU-AIR's reported altitude, and heading/position from GPS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from aatrack_core import manifest as mf
+from aatrack_core import schema
+from aatrack_core.errors import StageError
+from aatrack_core.geometry import qvec_to_rotmat, rotmat_to_qvec
+from aatrack_core.layout import Layout
+from aatrack_core.ui import info
+
+CODE = ("aatrack_build.colmap", "aatrack_core.o3d")
+EARTH_R = 6378137.0
+
+
+@dataclass(frozen=True)
+class Config:
+    near_camera_frac: float = 0.25
+    """Drop points closer to any camera centre than this fraction of the median flight height."""
+    neighbours: int = 10
+    """Statistical filter: neighbourhood size."""
+    sigma_k: float = 2.5
+    """Statistical filter: σ_lim = sigma_k · std of the mean neighbour distances."""
+    ransac_threshold_frac: float = 0.006
+    """RANSAC inlier distance as a fraction of the median flight height (0.15 m at 25 m)."""
+    ransac_iterations: int = 2000
+    below_ground_frac: float = 0.01
+    """Points further below the plane than this fraction of the flight height are dropped."""
+    min_inlier_ratio: float = 0.1
+    """Fail when fewer points than this fraction support the ground plane."""
+    max_gps_residual_m: float = 15.0
+    """Fail when camera centres and GPS disagree by more than this (RMS) after the fit."""
+    seed: int = 0
+
+
+def outputs(layout: Layout) -> list[Path]:
+    return [layout.points, layout.points_ply, layout.ground_plane, layout.poses]
+
+
+def fit_plane(xyz: np.ndarray, threshold: float, iterations: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    from aatrack_core.o3d import o3d
+
+    o3d.utility.random.seed(seed)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    plane, inl = pc.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=iterations)
+    mask = np.zeros(len(xyz), bool)
+    mask[np.asarray(inl, int)] = True
+    # refine on the inliers by least squares
+    P = xyz[mask]
+    c = P.mean(0)
+    n = np.linalg.svd(P - c, full_matrices=False)[2][-1]
+    return np.r_[n, -n @ c], mask
+
+
+def statistical_mask(xyz: np.ndarray, k: int, sigma_k: float) -> np.ndarray:
+    """True for points whose mean distance to their k neighbours lies in d_avg ± sigma_k·std."""
+    tree = cKDTree(xyz)
+    d, _ = tree.query(xyz, k=k + 1)
+    di = d[:, 1:].mean(1)
+    lim = sigma_k * di.std()
+    return np.abs(di - di.mean()) <= lim
+
+
+def enu(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) -> np.ndarray:
+    """Local east/north metres from latitude/longitude (equirectangular; fine over a few km)."""
+    return np.column_stack([np.deg2rad(lon - lon0) * EARTH_R * np.cos(np.deg2rad(lat0)), np.deg2rad(lat - lat0) * EARTH_R])
+
+
+def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
+    from . import colmap
+
+    frames = schema.read_parquet(layout.frames, "frames").to_pydict()
+    poses = schema.read_parquet(layout.poses_sfm, "poses").to_pydict()
+    rec = colmap.read_model(layout.sfm / "model")
+    pts = colmap.points(rec)
+    xyz = pts["xyz"]
+    reg = np.array(poses["registered"])
+    C = np.array(poses["centre"])[reg]
+    if len(xyz) < 50:
+        raise StageError(f"{layout.sfm / 'model'}: only {len(xyz)} 3D points; too few to fit a ground plane")
+
+    # a first plane to know the flight height in model units
+    scene_size = np.median(np.linalg.norm(xyz - np.median(xyz, 0), axis=1))
+    plane0, _ = fit_plane(xyz, 0.01 * scene_size, cfg.ransac_iterations, cfg.seed)
+    h0 = np.abs(C @ plane0[:3] + plane0[3])
+    h_med = float(np.median(h0))
+
+    status = np.array(["kept"] * len(xyz), dtype=object)
+    dcam, _ = cKDTree(C).query(xyz)
+    status[dcam < cfg.near_camera_frac * h_med] = "near_camera"
+    live = status == "kept"
+    st = statistical_mask(xyz[live], cfg.neighbours, cfg.sigma_k)
+    idx = np.flatnonzero(live)
+    status[idx[~st]] = "statistical"
+    live = status == "kept"
+    plane, inl_live = fit_plane(xyz[live], cfg.ransac_threshold_frac * h_med, cfg.ransac_iterations, cfg.seed)
+    if np.median(C @ plane[:3] + plane[3]) < 0:
+        plane = -plane
+    inlier = np.zeros(len(xyz), bool)
+    inlier[np.flatnonzero(live)[inl_live]] = True
+    ratio = float(inl_live.mean())
+    height_sfm = xyz @ plane[:3] + plane[3]
+    status[live & (height_sfm < -cfg.below_ground_frac * h_med)] = "below_ground"
+    if ratio < cfg.min_inlier_ratio:
+        raise StageError(f"ground plane fits badly: {100 * ratio:.1f} % of {int(live.sum())} points are inliers "
+                         f"(< {100 * cfg.min_inlier_ratio:.0f} %); the scene may not be flat or the cloud is noisy. "
+                         f"Try a larger ransac_threshold_frac (now {cfg.ransac_threshold_frac}).")
+
+    # metric scale from reported altitude vs height above the plane
+    hc = C @ plane[:3] + plane[3]
+    alt = np.array(frames["altitude_m"])[reg]
+    good = (alt > 1.0) & (hc > 0)
+    if good.sum() < 3:
+        raise StageError(f"{layout.frames}: too few frames with altitude > 1 m to give the scene metric scale")
+    s = float(np.median(alt[good] / hc[good]))
+    alt_res = float(np.sqrt(np.mean((s * hc[good] - alt[good]) ** 2)))
+
+    # ground frame: z = plane normal; heading and position from GPS
+    n = plane[:3]
+    e1 = np.cross([0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0], n)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    B = np.stack([e1, e2, n])  # sfm -> plane coordinates (right-handed, z up)
+    p0 = -plane[3] * n  # a point on the plane
+    uv = s * ((C - p0) @ B[:2].T)
+    lat, lon = np.array(frames["latitude"])[reg], np.array(frames["longitude"])[reg]
+    lat0, lon0 = float(np.mean(lat)), float(np.mean(lon))
+    g = enu(lat, lon, lat0, lon0)
+    a, b = uv - uv.mean(0), g - g.mean(0)
+    U, S_, Vt = np.linalg.svd(b.T @ a)
+    D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt))])
+    R2 = U @ D @ Vt
+    if np.linalg.det(R2) < 0:
+        raise StageError("camera path and GPS track have opposite handedness; the model is mirrored")
+    spread_uv = np.sqrt((a ** 2).sum(1).mean())
+    scale_gps = float(s * (S_ @ np.diag(D)) / (a ** 2).sum()) if spread_uv > 5.0 else float("nan")
+    t2 = g.mean(0) - R2 @ uv.mean(0)
+    gps_res = float(np.sqrt(np.mean(((uv @ R2.T + t2) - g) ** 2) * 2))
+    if gps_res > cfg.max_gps_residual_m:
+        raise StageError(f"camera centres and GPS disagree by {gps_res:.1f} m RMS after the fit "
+                         f"(> {cfg.max_gps_residual_m} m): wrong frames, a broken model, or bad GPS")
+    R3 = np.eye(3)
+    R3[:2, :2] = R2
+    R = R3 @ B
+    t = -s * R @ p0 + np.r_[t2, 0.0]
+    sim3 = np.eye(4)
+    sim3[:3, :3] = s * R
+    sim3[:3, 3] = t
+    xyz_g = s * xyz @ R.T + t
+    counts = {k: int((status == k).sum()) for k in ("kept", "near_camera", "statistical", "below_ground")}
+
+    schema.write_parquet({
+        "point_id": pts["point_id"], "xyz_sfm": xyz, "xyz": xyz_g, "height_m": s * height_sfm,
+        "rgb": pts["rgb"].astype(np.int16), "error": pts["error"], "track_length": pts["track_length"],
+        "status": list(status), "ground_inlier": inlier,
+    }, "points", layout.points)
+    _write_ply(xyz_g[status == "kept"], pts["rgb"][status == "kept"], layout.points_ply)
+
+    # poses in the ground frame
+    q, tv, cen = [], [], []
+    for r, qq, tt in zip(poses["registered"], poses["qvec"], poses["tvec"]):
+        if not r:
+            q.append([np.nan] * 4), tv.append([np.nan] * 3), cen.append([np.nan] * 3)
+            continue
+        Rc = qvec_to_rotmat(qq) @ R.T
+        tc = s * np.asarray(tt) - Rc @ t
+        q.append(rotmat_to_qvec(Rc)), tv.append(tc), cen.append(-Rc.T @ tc)
+    out = dict(poses)
+    out.update(qvec=np.array(q), tvec=np.array(tv), centre=np.array(cen))
+    schema.write_parquet(out, "poses", layout.poses)
+    schema.write_json({
+        "plane_sfm": list(map(float, plane)), "inlier_ratio": ratio,
+        "inlier_rms_m": float(s * np.sqrt(np.mean(height_sfm[inlier] ** 2))),
+        "scale": s, "scale_gps": scale_gps, "scale_source": "altitude", "R": R.tolist(), "t": t.tolist(),
+        "sim3": sim3.tolist(), "geo_reference": {"latitude": lat0, "longitude": lon0},
+        "gps_residual_rms_m": gps_res, "altitude_residual_rms_m": alt_res, "counts": counts,
+    }, "ground_plane", layout.ground_plane)
+    info(f"  points kept {counts['kept']}, near camera {counts['near_camera']}, statistical {counts['statistical']}, "
+         f"below ground {counts['below_ground']}; plane inliers {100 * ratio:.1f} %; scale {s:.4f} m/unit "
+         f"(GPS {scale_gps:.4f}); GPS residual {gps_res:.2f} m")
+    return layout.ground_plane
+
+
+def _write_ply(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:
+    import trimesh
+
+    from aatrack_core.fsutil import tmp_name
+
+    tmp = tmp_name(path)
+    trimesh.PointCloud(xyz, colors=np.c_[rgb, np.full(len(rgb), 255, np.uint8)]).export(str(tmp), file_type="ply")
+    tmp.replace(path)
