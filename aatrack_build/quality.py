@@ -49,3 +49,52 @@ def reconstruction(layout: Layout) -> dict:
         "scale_error_pct": float(100 * (plane["scale"] / s_true - 1)),
         "ground_normal_error_deg": normal_err,
     }
+
+
+def depth(layout: Layout, every: int = 1) -> dict:
+    """Depth maps against truth depth: ground AbsRel, structure recall, false structure on pure ground."""
+    from aatrack_core.depth import DepthMaps
+    from aatrack_core.geometry import qvec_to_rotmat
+
+    cam = json.loads((layout.truth / "camera.json").read_text())
+    tp = schema.read_parquet(layout.truth / "poses.parquet", "truth_poses").to_pydict()
+    dm = DepthMaps(layout.depth, cache_frames=2)
+    st = cam["depth_stride"]
+    rel, s_hit, s_tot, g_false, g_tot = [], 0, 0, 0, 0
+    frames = dm.frames()[::every]
+    for f in frames:
+        if not dm.rows["has_depth"][dm.index[f]]:
+            continue
+        with np.load(layout.truth / "depth" / f"{f:06d}.npz") as z:
+            dt = z["depth"].astype(np.float64)
+            veh = np.unpackbits(z["vehicle"])[: dt.size].reshape(dt.shape).astype(bool)
+        v, u = np.mgrid[0:dt.shape[0], 0:dt.shape[1]]
+        uv = np.column_stack([u.ravel() * st + st // 2 + 0.5, v.ravel() * st + st // 2 + 0.5])
+        R = qvec_to_rotmat(tp["qvec"][f])
+        C = np.array(tp["centre"][f])
+        ray = np.column_stack([(uv[:, 0] - cam["cx"]) / cam["fx"], (uv[:, 1] - cam["cy"]) / cam["fy"], np.ones(len(uv))])
+        z_world = C[2] + dt.ravel() * (ray @ R)[:, 2]
+        ok = (dt.ravel() > 0) & ~veh.ravel()
+        ground = ok & (z_world < 0.15)
+        struct = ok & (z_world >= 2.0)
+        ours = dm.at(f, uv)
+        g = dm.grid(f)
+        s = g["stride"]
+        ci = np.clip((uv[:, 0] // s).astype(int), 0, g["depth"].shape[1] - 1)
+        ri = np.clip((uv[:, 1] // s).astype(int), 0, g["depth"].shape[0] - 1)
+        mark = g["structure"][ri, ci]
+        gm = ground & np.isfinite(ours)
+        rel.append(np.abs(ours[gm] - dt.ravel()[gm]) / dt.ravel()[gm])
+        s_hit += int((mark & struct).sum())
+        s_tot += int(struct.sum())
+        g_false += int((mark & ground).sum())
+        g_tot += int(ground.sum())
+    r = np.concatenate(rel) if rel else np.array([np.nan])
+    return {
+        "frames_evaluated": len(frames),
+        "ground_median_abs_rel_pct": float(100 * np.median(r)),
+        "structure_marked_nearer_pct": float(100 * s_hit / max(s_tot, 1)),
+        "ground_marked_structure_pct": float(100 * g_false / max(g_tot, 1)),
+        "structure_pixels": s_tot,
+        "ground_pixels": g_tot,
+    }

@@ -36,7 +36,7 @@ class Config:
     """COLMAP camera model shared by all frames."""
     refine_focal: bool = False
     """Let bundle adjustment move the focal length (weakly constrained on flat, oblique scenes)."""
-    max_features: int = 4096
+    max_features: int = 2048
     """SIFT features per image."""
     first_octave: int = 0
     """SIFT's first octave; COLMAP's default -1 doubles the image first (about 3x slower, for small images)."""
@@ -45,7 +45,7 @@ class Config:
     quadratic_overlap: bool = True
     """Also match frames 2^k apart (helps close small loops and bridge weak frames)."""
     threads: int = 2
-    global_ba_ratio: float = 1.2
+    global_ba_ratio: float = 1.4
     """Run global bundle adjustment when the model grew by this factor (COLMAP default 1.1)."""
     global_ba_iterations: int = 30
     seed: int = 0

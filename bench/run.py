@@ -77,6 +77,77 @@ def synth_render() -> dict:
     return out
 
 
+def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres) -> dict:
+    import numpy as np
+
+    from aatrack_build import colmap, quality, sfm
+
+    cfg = sfm.Config()
+    db = work / "database.db"
+    t = {}
+    import cv2
+
+    h, w = cv2.imread(str(image_dir / names[0])).shape[:2]
+    with colmap.log_to(work / "log"):
+        t0 = time.perf_counter()
+        if ours:
+            params = sfm.camera_params(cfg, w, h)
+            colmap.import_images(db, image_dir, names, cfg.camera_model, params)
+            colmap.extract(db, image_dir, names, cfg.camera_model, params, cfg.max_features, cfg.threads, cfg.first_octave)
+        else:  # COLMAP's defaults: SIMPLE_RADIAL, focal guessed from the image size, first octave -1
+            colmap.import_images(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0])
+            colmap.extract(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0], 8192, 2, -1)
+        t["extract"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if ours:
+            colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
+        else:
+            colmap.match_exhaustive(db, 2)
+        t["match"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        opt = colmap.MapOptions(threads=2, global_ba_ratio=cfg.global_ba_ratio, global_ba_iterations=cfg.global_ba_iterations) \
+            if ours else colmap.MapOptions(threads=2, defaults=True)
+        rec, _ = colmap.largest(colmap.incremental_map(db, image_dir, work / "maps", opt))
+        t["map"] = time.perf_counter() - t0
+    ps = colmap.poses(rec) if rec else {}
+    reg = [n in ps for n in names]
+    out = {f"{k}_s_per_frame": round(v / len(names), 4) for k, v in t.items()}
+    out["total_s"] = round(sum(t.values()), 2)
+    out["registered_fraction"] = round(float(np.mean(reg)), 4)
+    if sum(reg) >= 3:
+        S = np.array([ps[n]["centre"] for n, r in zip(names, reg) if r])
+        T = truth_centres[np.array(reg)]
+        s, R, tt = quality.align(S, T, True)
+        path = float(np.sum(np.linalg.norm(np.diff(truth_centres, axis=0), axis=1)))
+        out["camera_error_sim3_pct_of_path"] = round(100 * float(np.sqrt(np.mean(np.sum((s * S @ R.T + tt - T) ** 2, 1)))) / path, 4)
+    return out
+
+
+@bench
+def sfm_vs_exhaustive() -> dict:
+    """SfM seconds per frame by phase: ours (focal prior, sequential matching, tuned mapping) against COLMAP's
+    defaults with exhaustive matching, side by side on the same frames of the generated seq1 (default profile)."""
+    import numpy as np
+
+    from aatrack_build.pipeline import Pipeline
+    from aatrack_core import manifest as mf
+    from aatrack_core import schema
+
+    n = int(__import__("os").environ.get("BENCH_SFM_FRAMES", "80"))
+    p = Pipeline(mf.load("seq1"))
+    p.run(until="ingest")
+    names = schema.read_parquet(p.layout.frames, "frames").to_pydict()["image_name"][:n]
+    truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])[:n]
+    out = {"frames": n}
+    with tempfile.TemporaryDirectory() as d:
+        (Path(d) / "a").mkdir()
+        (Path(d) / "b").mkdir()
+        out["ours"] = _sfm_once(names, p.layout.images, Path(d) / "a", True, truth)
+        out["colmap_defaults_exhaustive"] = _sfm_once(names, p.layout.images, Path(d) / "b", False, truth)
+    out["time_ratio"] = round(out["colmap_defaults_exhaustive"]["total_s"] / out["ours"]["total_s"], 2)
+    return out
+
+
 def main(argv: list[str]) -> None:
     names = argv or list(BENCHES)
     OUT.mkdir(parents=True, exist_ok=True)

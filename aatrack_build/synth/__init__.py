@@ -212,8 +212,9 @@ def render_frame(world: World, renderer, i: int, work: Path) -> None:
         rows.append(row)
     stride = cfg.truth_depth_stride
     d16 = np.where(np.isfinite(depth), depth, 0)[stride // 2::stride, stride // 2::stride].astype(np.float16)
+    veh = (vis >= 0)[stride // 2::stride, stride // 2::stride]
     tmp = work / f".{i:06d}.tmp"
-    np.savez_compressed(tmp.with_suffix(".npz"), depth=d16)
+    np.savez_compressed(tmp.with_suffix(".npz"), depth=d16, vehicle=np.packbits(veh), shape=np.array(veh.shape))
     (work / f".{i:06d}.json.tmp").write_text(json.dumps(rows))
     (work / f".{i:06d}.jpg.tmp").write_bytes(buf.tobytes())
     tmp.with_suffix(".npz").replace(work / f"{i:06d}.npz")

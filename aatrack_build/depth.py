@@ -1,0 +1,205 @@
+"""Stage ``depth``: bake a depth map approximation for every registered frame.
+
+The ground is dense and exact: pixel -> ground plane (SPEC eqs. 4-6). Above it,
+the filtered cloud's above-ground points are clustered (DBSCAN) and each
+cluster becomes a solid convex hull (trees, buildings), written as
+``depth/structure.ply`` and ray-cast per frame with Open3D. (A height field of
+columns was tried first: on the tiny sequence it marked 11 % of pure ground
+as structure at 83 % structure recall; hulls gave 3 % at 75 %.)
+Frames are baked on a grid of one ray per stride x stride pixels; the reader
+(``aatrack_core.depth``) recomputes ground depth exactly at any pixel.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aatrack_core import manifest as mf
+from aatrack_core import schema
+from aatrack_core.depth import ground_depth
+from aatrack_core.fsutil import publish, remove
+from aatrack_core.geometry import intrinsics_matrix, pixel_rays, qvec_to_rotmat
+from aatrack_core.layout import Layout
+from aatrack_core.ui import info, progress
+
+CODE = ("aatrack_core.depth", "aatrack_core.o3d")
+
+
+@dataclass(frozen=True)
+class Config:
+    grid_width: int = 480
+    """Rays per image row; stride = ceil(image width / grid_width) pixels per cell."""
+    min_height_m: float = 1.0
+    """Points higher than this above the plane are structure."""
+    cluster_eps_m: float = 1.0
+    """DBSCAN neighbour distance: structure points closer than this belong to one object."""
+    cluster_min_points: int = 5
+    """DBSCAN core size; smaller groups of structure points are noise."""
+    grow_m: float = 0.0
+    """Push hull vertices outwards by this much (points lie on the surface, the hull inside it)."""
+    structure_label_m: float = 0.5
+    """A ray's first hit counts as structure when it is this far nearer than the ground."""
+    max_ground_range_m: float = 400.0
+    """Ground farther than this from the camera is marked invalid."""
+
+
+def outputs(layout: Layout) -> list[Path]:
+    return [layout.depth]
+
+
+def structure_mesh(xyz: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, int]:
+    """Solid surfaces for the structure above the ground: one convex hull per DBSCAN cluster of above-ground points.
+
+    Tree canopies and buildings are close to convex, so a hull makes a canopy solid where the sparse cloud
+    has only its surface points; separate trees stay separate as long as their points are further than
+    ``cluster_eps_m`` apart. Returns vertices, triangles and the number of clusters.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    from aatrack_core.o3d import o3d
+
+    S = xyz[xyz[:, 2] > cfg.min_height_m]
+    if len(S) < 4:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(S))
+    lab = np.asarray(pc.cluster_dbscan(eps=cfg.cluster_eps_m, min_points=cfg.cluster_min_points))
+    V, F, off, n = [], [], 0, 0
+    for k in range(lab.max() + 1):
+        P = S[lab == k]
+        try:
+            h = ConvexHull(P)
+        except QhullError:  # flat or degenerate cluster
+            continue
+        v = P[h.vertices]
+        if cfg.grow_m:
+            d = v - P.mean(0)
+            v = v + cfg.grow_m * d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-6)
+        idx = np.full(len(P), -1)
+        idx[h.vertices] = np.arange(len(h.vertices))
+        V.append(v)
+        F.append(idx[h.simplices] + off)
+        off += len(v)
+        n += 1
+    if not V:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0
+    return np.vstack(V).astype(np.float32), np.vstack(F).astype(np.int32), n
+
+
+class Baker:
+    """Bakes one frame's depth grid from the structure mesh and the ground plane."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, cfg: Config, K: np.ndarray, width: int, height: int):
+        from aatrack_core.o3d import RayScene
+
+        self.cfg = cfg
+        self.stride = int(np.ceil(width / cfg.grid_width))
+        s = self.stride
+        self.gw, self.gh = int(np.ceil(width / s)), int(np.ceil(height / s))
+        u = (np.arange(self.gw) * s + s / 2.0)
+        v = (np.arange(self.gh) * s + s / 2.0)
+        self.uv = np.stack(np.meshgrid(u, v), -1).reshape(-1, 2)
+        # ray directions with camera z = 1 through the grid centres
+        Kg = K.copy()
+        Kg[0, 2] = (K[0, 2]) / s
+        Kg[1, 2] = (K[1, 2]) / s
+        Kg[0, 0] /= s
+        Kg[1, 1] /= s
+        self.rays_c = pixel_rays(Kg, self.gw, self.gh).reshape(-1, 3)
+        self.K = K
+        self.scene = RayScene() if len(F) else None
+        if self.scene is not None:
+            self.scene.add(V, F)
+
+    def bake(self, R: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+        C = -R.T @ t
+        zg = ground_depth(self.K, R, t, self.uv)
+        depth = np.where(np.isfinite(zg), zg, np.inf).astype(np.float32)
+        struct = np.zeros(len(depth), bool)
+        if self.scene is not None:
+            dirs = (self.rays_c @ R.astype(np.float32)).astype(np.float32)
+            rays = np.concatenate([np.broadcast_to(C.astype(np.float32), dirs.shape), dirs], 1)
+            hit = self.scene.cast(rays)["t"]
+            struct = hit < depth - self.cfg.structure_label_m
+            depth = np.where(struct, hit, depth)
+        valid = np.isfinite(depth) & (depth < self.cfg.max_ground_range_m)
+        depth = np.where(valid, depth, 0)
+        shp = (self.gh, self.gw)
+        return {"depth": depth.reshape(shp).astype(np.float16), "structure": np.packbits(struct),
+                "valid": np.packbits(valid), "structure_fraction": float(struct.mean())}
+
+
+def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
+    import trimesh
+
+    frames = schema.read_parquet(layout.frames, "frames").to_pydict()
+    poses = schema.read_parquet(layout.poses, "poses").to_pydict()
+    pts = schema.read_parquet(layout.points, "points", columns=["xyz", "status"]).to_pydict()
+    xyz = np.array(pts["xyz"])[np.array(pts["status"]) == "kept"]
+    V, F, n_clusters = structure_mesh(xyz, cfg)
+    W, Hh = frames["width"][0], frames["height"][0]
+    reg = [i for i, r in enumerate(poses["registered"]) if r]
+    i0 = reg[0]
+    K = intrinsics_matrix(poses["fx"][i0], poses["fy"][i0], poses["cx"][i0], poses["cy"][i0])
+    baker = Baker(V, F, cfg, K, W, Hh)
+
+    work = layout.work("depth")
+    key = hashlib.sha256(json.dumps([asdict(cfg), _sha(layout.poses), _sha(layout.points)]).encode()).hexdigest()
+    if work.exists() and (not (work / "key").exists() or (work / "key").read_text() != key):
+        shutil.rmtree(work)
+    (work / "maps").mkdir(parents=True, exist_ok=True)
+    (work / "key").write_text(key)
+    fracs = {}
+    todo = [i for i in reg if not (work / "maps" / f"{i:06d}.npz").exists()]
+    if len(todo) < len(reg):
+        info(f"  resuming: {len(reg) - len(todo)} of {len(reg)} depth maps already baked")
+    for i in progress(todo, f"baking depth {m.name}"):
+        out = baker.bake(qvec_to_rotmat(poses["qvec"][i]), np.array(poses["tvec"][i]))
+        tmp = work / "maps" / f".{i:06d}.tmp.npz"
+        np.savez_compressed(tmp, depth=out["depth"], structure=out["structure"], valid=out["valid"])
+        tmp.replace(work / "maps" / f"{i:06d}.npz")
+    tmp = layout.dir / ".depth.tmp"
+    remove(tmp)
+    shutil.copytree(work / "maps", tmp)
+    rows = {k: [] for k in ("frame", "has_depth", "file", "stride", "grid_width", "grid_height", "qvec", "tvec", "fx", "fy",
+                            "cx", "cy", "structure_fraction", "bytes")}
+    regset = set(reg)
+    for i in frames["frame"]:
+        ok = i in regset
+        f = f"{i:06d}.npz" if ok else ""
+        if ok:
+            with np.load(tmp / f) as z:
+                sf = float(np.unpackbits(z["structure"])[: baker.gw * baker.gh].mean())
+        rows["frame"].append(i)
+        rows["has_depth"].append(ok)
+        rows["file"].append(f)
+        rows["stride"].append(baker.stride)
+        rows["grid_width"].append(baker.gw if ok else 0)
+        rows["grid_height"].append(baker.gh if ok else 0)
+        rows["qvec"].append(poses["qvec"][i] if ok else [np.nan] * 4)
+        rows["tvec"].append(poses["tvec"][i] if ok else [np.nan] * 3)
+        for k in ("fx", "fy", "cx", "cy"):
+            rows[k].append(poses[k][i] if ok else np.nan)
+        rows["structure_fraction"].append(sf if ok else np.nan)
+        rows["bytes"].append((tmp / f).stat().st_size if ok else 0)
+    rows["qvec"] = np.array(rows["qvec"], float)
+    rows["tvec"] = np.array(rows["tvec"], float)
+    schema.write_parquet(rows, "depth_index", tmp / "depth_index.parquet")
+    if len(F):
+        trimesh.Trimesh(V, F, process=False).export(str(tmp / "structure.ply"))
+    publish(tmp, layout.depth)
+    shutil.rmtree(work, ignore_errors=True)
+    unreg = [i for i in frames["frame"] if i not in regset]
+    info(f"  {len(reg)} depth maps ({baker.gw}x{baker.gh}, stride {baker.stride}); {n_clusters} structure hulls; "
+         f"mean structure fraction {np.nanmean(rows['structure_fraction']):.3f}"
+         + (f"; no depth for unregistered frames {unreg}" if unreg else ""))
+    return layout.depth
+
+
+def _sha(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
