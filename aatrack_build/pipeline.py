@@ -125,7 +125,8 @@ class Pipeline:
         mod = self.module(name)
         own = list(mod.inputs(self.layout, self.manifest, self.config(name))) if hasattr(mod, "inputs") else []
         for d in self.deps(name):
-            own.extend(self.module(d).outputs(self.layout))
+            # truth/ is for checks and benchmarks only: no stage reads it, so it is no stage's input
+            own.extend(p for p in self.module(d).outputs(self.layout) if p != self.layout.truth)
         return own
 
     def code_version(self, name: str) -> str:

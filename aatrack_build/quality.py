@@ -98,3 +98,69 @@ def depth(layout: Layout, every: int = 1) -> dict:
         "structure_pixels": s_tot,
         "ground_pixels": g_tot,
     }
+
+
+def tracks(layout: Layout) -> dict:
+    """Tracks against truth: IDF1, moving-object selection precision/recall, occlusion-flag F1, counts."""
+    from scipy.optimize import linear_sum_assignment
+
+    of = schema.read_parquet(layout.truth / "object_frames.parquet", "truth_object_frames").to_pydict()
+    objs = schema.read_parquet(layout.truth / "objects.parquet", "truth_objects").to_pydict()
+    det = schema.read_parquet(layout.detections, "detections").to_pydict()
+    tr = schema.read_parquet(layout.tracks, "tracks").to_pydict()
+    moving = {o for o, mv in zip(objs["oid"], objs["moving"]) if mv}
+    # which truth object each AU-AIR box came from: same frame, same box
+    key = {}
+    for o, f, d, b in zip(of["oid"], of["frame"], of["detected"], of["det_box"]):
+        if d:
+            key[(f, tuple(int(round(v)) for v in b))] = o
+    det_oid = [key.get((f, (int(x), int(y), int(w), int(h)))) for f, x, y, w, h in
+               zip(det["frame"], det["x"], det["y"], det["w"], det["h"])]
+    vis = {(o, f): v for o, f, v in zip(of["oid"], of["frame"], of["visible_fraction"])}
+    n_det = {}
+    for o in det_oid:
+        if o is not None:
+            n_det[o] = n_det.get(o, 0) + 1
+    truth_moving = {o for o in moving if n_det.get(o, 0) >= 5}
+    # IDF1 over detected boxes of moving objects
+    tids = sorted(set(tr["track_id"]))
+    gt = sorted(truth_moving)
+    M = np.zeros((len(tids), len(gt)))
+    ti = {t: i for i, t in enumerate(tids)}
+    gi = {g: i for i, g in enumerate(gt)}
+    pred_n = np.zeros(len(tids))
+    for t, src, d in zip(tr["track_id"], tr["source"], tr["det_id"]):
+        if src != "detected":
+            continue
+        pred_n[ti[t]] += 1
+        o = det_oid[d]
+        if o in gi:
+            M[ti[t], gi[o]] += 1
+    gt_n = np.array([sum(1 for o in det_oid if o == g) for g in gt], float)
+    r, c = linear_sum_assignment(-M) if M.size else ([], [])
+    idtp = float(M[r, c].sum()) if M.size else 0.0
+    idf1 = 2 * idtp / max(pred_n.sum() + gt_n.sum(), 1)
+    # moving selection: each track's majority object
+    major = {t: (gt[int(np.argmax(M[ti[t]]))] if M[ti[t]].sum() else None) for t in tids}
+    sel_tp = len({o for o in major.values() if o in truth_moving})
+    precision = sum(1 for o in major.values() if o in truth_moving) / max(len(tids), 1)
+    recall = sel_tp / max(len(truth_moving), 1)
+    # occlusion flags on rows whose object is known and in the image
+    tp = fp = fn = 0
+    for t, f, occ in zip(tr["track_id"], tr["frame"], tr["occluded"]):
+        o = major.get(t)
+        v = vis.get((o, f))
+        if o is None or v is None:
+            continue
+        true_occ = v < 0.9
+        tp += occ and true_occ
+        fp += occ and not true_occ
+        fn += (not occ) and true_occ
+    f1 = 2 * tp / max(2 * tp + fp + fn, 1)
+    occ_objects = {o for o in truth_moving if any(vis.get((o, f), 1) < 0.9 for f in range(10 ** 4) if (o, f) in vis)}
+    return {
+        "idf1": idf1, "moving_precision": precision, "moving_recall": recall,
+        "occlusion_f1": f1, "occlusion_precision": tp / max(tp + fp, 1), "occlusion_recall": tp / max(tp + fn, 1),
+        "tracks": len(tids), "tracks_occluded": len({t for t, o in zip(tr["track_id"], tr["occluded"]) if o}),
+        "truth_moving_objects": len(truth_moving), "truth_occluded_objects": len(occ_objects),
+    }

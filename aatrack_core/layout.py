@@ -90,6 +90,10 @@ class Layout:
     def tracks(self) -> Path:
         return self.dir / "tracks.parquet"
 
+    @property
+    def tracks_report(self) -> Path:
+        return self.dir / "tracks_report.json"
+
     # check
     @property
     def quality(self) -> Path:

@@ -148,6 +148,58 @@ def sfm_vs_exhaustive() -> dict:
     return out
 
 
+@bench
+def depth_bake() -> dict:
+    """Depth baking frames/s at the default profile's size and at 1920x1080, bytes per frame on disk, and
+    DepthMaps.at() for 1,000 pixels (median of 200 calls, frame cached), on the structure of the built seq1."""
+    import numpy as np
+
+    from aatrack_build import depth
+    from aatrack_build.pipeline import Pipeline
+    from aatrack_core import manifest as mf
+    from aatrack_core import schema
+    from aatrack_core.depth import DepthMaps
+    from aatrack_core.geometry import intrinsics_matrix, qvec_to_rotmat
+
+    p = Pipeline(mf.load("seq1"))
+    p.run(until="depth")
+    lay = p.layout
+    poses = schema.read_parquet(lay.poses, "poses").to_pydict()
+    pts = schema.read_parquet(lay.points, "points", columns=["xyz", "status"]).to_pydict()
+    xyz = np.array(pts["xyz"])[np.array(pts["status"]) == "kept"]
+    cfg = depth.Config()
+    V, F, _ = depth.structure_mesh(xyz, cfg)
+    reg = [i for i, r in enumerate(poses["registered"]) if r][:60]
+    out = {}
+    for w, h in ((960, 540), (1920, 1080)):
+        s = w / 960
+        K = intrinsics_matrix(poses["fx"][reg[0]] * s, poses["fy"][reg[0]] * s, poses["cx"][reg[0]] * s, poses["cy"][reg[0]] * s)
+        b = depth.Baker(V, F, cfg, K, w, h)
+        ts, sizes = [], []
+        with tempfile.TemporaryDirectory() as d:
+            for i in reg:
+                t0 = time.perf_counter()
+                o = b.bake(qvec_to_rotmat(poses["qvec"][i]), np.array(poses["tvec"][i]))
+                f = Path(d) / f"{i}.npz"
+                np.savez_compressed(f, depth=o["depth"], structure=o["structure"], valid=o["valid"])
+                ts.append(time.perf_counter() - t0)
+                sizes.append(f.stat().st_size)
+        out[f"{w}x{h}_frames_per_s"] = round(1 / statistics.median(ts), 1)
+        out[f"{w}x{h}_bytes_per_frame"] = int(statistics.median(sizes))
+        out[f"{w}x{h}_grid"] = f"{b.gw}x{b.gh} (stride {b.stride})"
+    dm = DepthMaps(lay.depth)
+    uv = np.random.default_rng(0).uniform([0, 0], [960, 540], (1000, 2))
+    f0 = dm.frames()[0]
+    dm.at(f0, uv)
+    ts = []
+    for _ in range(200):
+        t0 = time.perf_counter()
+        dm.at(f0, uv)
+        ts.append(time.perf_counter() - t0)
+    out["lookup_1000px_ms"] = round(1000 * statistics.median(ts), 4)
+    return out
+
+
 def main(argv: list[str]) -> None:
     names = argv or list(BENCHES)
     OUT.mkdir(parents=True, exist_ok=True)

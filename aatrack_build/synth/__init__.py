@@ -31,7 +31,7 @@ from aatrack_core.ui import info, progress
 CODE = ("aatrack_build.synth.scene", "aatrack_build.synth.traffic", "aatrack_build.synth.camera",
         "aatrack_build.synth.render", "aatrack_build.synth.pictures", "aatrack_core.geometry")
 
-CATEGORIES = ["Human", "Car", "Truck", "Van", "Motorbike", "Bicycle", "Bus", "Trailer"]
+from aatrack_core.vehicles import CATEGORIES
 
 
 @dataclass(frozen=True)

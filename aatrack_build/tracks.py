@@ -1,0 +1,313 @@
+"""Stage ``tracks``: link AU-AIR detections into tracks with identities, keep the moving ones, flag occlusions.
+
+Detections are compared where motion is physical: each box centre is cast onto
+a plane at the height of a vehicle's middle above the ground plane, in metres,
+so a panning or circling camera does not break identities. Tracks follow a
+constant-velocity model; frame-to-frame assignment is a Hungarian matching
+(scipy) on predicted ground distance, gated by a radius that grows while a
+track is hidden. Gaps are bridged with boxes interpolated along the ground
+path and projected back. Occlusion evidence per frame: a gap, scene structure
+in the depth map nearer than the object inside its expected box, a detection
+box cut short of the expected box, or an overlapping nearer box.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from aatrack_core import manifest as mf
+from aatrack_core import schema
+from aatrack_core.depth import DepthMaps
+from aatrack_core.fsutil import atomic_write_text
+from aatrack_core.geometry import intrinsics_matrix, pixel_to_plane, project, qvec_to_rotmat
+from aatrack_core.layout import Layout
+from aatrack_core.ui import info, progress
+from aatrack_core.vehicles import CLASS_DIMS
+
+@dataclass(frozen=True)
+class Config:
+    centre_height_m: float = 0.75
+    """Box centres are cast onto a plane this high above the ground (a vehicle's middle)."""
+    gate_m: float = 2.5
+    """Largest distance between a track's predicted position and a detection in the next frame."""
+    gate_growth_m: float = 0.6
+    """Extra gate radius per frame a track has been hidden."""
+    max_gap_frames: int = 40
+    """A track that stays unmatched longer than this (8 s at 5 fps) ends."""
+    velocity_smoothing: float = 0.5
+    """Weight of the newest velocity measurement (exponential smoothing)."""
+    min_detections: int = 5
+    """Tracks with fewer detections are dropped."""
+    moving_min_extent_m: float = 3.0
+    """Moving-object rule: a track is moving when its ground positions span at least this many metres ..."""
+    moving_min_speed_ms: float = 1.0
+    """... and its median speed over moving stretches exceeds this (parked cars are distractors)."""
+    depth_margin_m: float = 2.5
+    """Depth evidence: a sample of the expected box is occluded when the depth map is this much nearer than the object."""
+    depth_min_fraction: float = 0.12
+    """Occluded when at least this fraction of the expected box's samples are occluded."""
+    cut_ratio: float = 0.75
+    """Occluded when a detection box's area, relative to the expected box's, falls below this fraction of the
+    track's usual ratio (its 75th percentile): the box was cut short by an occluder."""
+    min_gap_for_occlusion: int = 2
+    """Gaps at least this long are occlusions; a shorter gap with no other evidence is a missed detection."""
+
+
+def outputs(layout: Layout) -> list[Path]:
+    return [layout.tracks, layout.tracks_report]
+
+
+class Cameras:
+    def __init__(self, poses: dict):
+        self.ok = np.array(poses["registered"])
+        self.R = [qvec_to_rotmat(q) if r else None for q, r in zip(poses["qvec"], poses["registered"])]
+        self.t = [np.array(t) for t in poses["tvec"]]
+        self.K = [intrinsics_matrix(fx, fy, cx, cy) for fx, fy, cx, cy in
+                  zip(poses["fx"], poses["fy"], poses["cx"], poses["cy"])]
+
+    def to_ground(self, f: int, uv: np.ndarray, height: float) -> np.ndarray:
+        X, _ = pixel_to_plane(self.K[f], self.R[f], self.t[f], uv, (0.0, 0.0, 1.0, height))
+        return X[:, :2]
+
+    def box_of(self, f: int, xy: np.ndarray, yaw: float, dims) -> tuple[np.ndarray, float]:
+        """Projected box (x, y, w, h) of a cuboid on the ground and the z-depth of its centre."""
+        L, W, H = dims
+        c, s = np.cos(yaw), np.sin(yaw)
+        P = np.array([[xy[0] + c * a - s * b, xy[1] + s * a + c * b, z] for a in (-L / 2, L / 2)
+                      for b in (-W / 2, W / 2) for z in (0.0, H)])
+        uv, z = project(self.K[f], self.R[f], self.t[f], P)
+        _, zc = project(self.K[f], self.R[f], self.t[f], np.array([[xy[0], xy[1], H / 2]]))
+        lo, hi = uv.min(0), uv.max(0)
+        return np.r_[lo, hi - lo], float(zc[0])
+
+
+def link(frames_n: int, cams: Cameras, det: dict, cfg: Config) -> list[list[int]]:
+    """Detection ids per track, in frame order."""
+    by_frame: dict[int, list[int]] = {}
+    for i, f in enumerate(det["frame"]):
+        by_frame.setdefault(f, []).append(i)
+    xy = np.full((len(det["frame"]), 2), np.nan)
+    for f, ids in by_frame.items():
+        if not cams.ok[f]:
+            continue
+        uv = np.column_stack([np.array(det["x"])[ids] + np.array(det["w"])[ids] / 2,
+                              np.array(det["y"])[ids] + np.array(det["h"])[ids] / 2])
+        xy[ids] = cams.to_ground(f, uv, cfg.centre_height_m)
+    det["_xy"] = xy
+    tracks: list[dict] = []
+    for f in range(frames_n):
+        ids = [i for i in by_frame.get(f, []) if np.isfinite(xy[i, 0])]
+        live = [t for t in tracks if t["alive"]]
+        if live and ids:
+            pred = np.array([t["pos"] + t["vel"] * (f - t["last"]) for t in live])
+            D = np.linalg.norm(pred[:, None, :] - xy[ids][None, :, :], axis=2)
+            gate = np.array([cfg.gate_m + cfg.gate_growth_m * (f - t["last"] - 1) for t in live])
+            cost = np.where(D <= gate[:, None], D, 1e6)
+            r, c = linear_sum_assignment(cost)
+            used = set()
+            for a, b in zip(r, c):
+                if cost[a, b] >= 1e6:
+                    continue
+                t, i = live[a], ids[b]
+                dt = f - t["last"]
+                v = (xy[i] - t["pos"]) / dt
+                t["vel"] = v if len(t["ids"]) == 1 else (1 - cfg.velocity_smoothing) * t["vel"] + cfg.velocity_smoothing * v
+                t["pos"], t["last"] = xy[i], f
+                t["ids"].append(i)
+                used.add(i)
+            ids = [i for i in ids if i not in used]
+        for i in ids:
+            tracks.append({"ids": [i], "pos": xy[i], "vel": np.zeros(2), "last": f, "alive": True})
+        for t in tracks:
+            if t["alive"] and f - t["last"] > cfg.max_gap_frames:
+                t["alive"] = False
+    return [t["ids"] for t in tracks]
+
+
+def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
+    frames = schema.read_parquet(layout.frames, "frames").to_pydict()
+    det = schema.read_parquet(layout.detections, "detections").to_pydict()
+    poses = schema.read_parquet(layout.poses, "poses").to_pydict()
+    cams = Cameras(poses)
+    depth = DepthMaps(layout.depth, cache_frames=4)
+    n = len(frames["frame"])
+    W, H = frames["width"][0], frames["height"][0]
+    groups = link(n, cams, det, cfg)
+    xy = det["_xy"]
+    boxes = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
+    cls = np.array(det["class_id"])
+    rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
+                            "ground_xy", "class_id")}
+    stationary, kept = [], 0
+    per_frame_rows: dict[int, list[int]] = {}
+    for ids in progress(groups, "linking tracks"):
+        if len(ids) < cfg.min_detections:
+            continue
+        fr = np.array([det["frame"][i] for i in ids])
+        P = xy[ids]
+        extent = float(np.max(np.linalg.norm(P[:, None] - P[None], axis=2)))
+        sp = np.linalg.norm(np.diff(P, axis=0), axis=1) / np.diff(fr) * m.sample_rate_hz
+        speed = float(np.median(sp)) if len(sp) else 0.0
+        c = int(np.bincount(cls[ids]).argmax())
+        if extent < cfg.moving_min_extent_m or np.percentile(sp, 75) < cfg.moving_min_speed_ms:
+            stationary.append({"detections": len(ids), "extent_m": extent, "median_speed_ms": speed,
+                               "first_frame": int(fr[0]), "last_frame": int(fr[-1])})
+            continue
+        tid = kept
+        kept += 1
+        # smooth ground path (robust against boxes cut by occluders), then interpolate over gaps
+        allf = np.arange(fr[0], fr[-1] + 1)
+        sm = np.column_stack([_moving_median(fr, P[:, k], 2) for k in range(2)])
+        path = np.column_stack([np.interp(allf, fr, sm[:, k]) for k in range(2)])
+        vel = np.gradient(path, axis=0)
+        yaw = np.arctan2(vel[:, 1], vel[:, 0])
+        yaw = _hold(yaw, np.linalg.norm(vel, axis=1) > 0.05)
+        dims = CLASS_DIMS.get(c, CLASS_DIMS[1])
+        det_at = dict(zip(fr.tolist(), ids))
+        gap_len = np.zeros(len(allf), int)
+        k = 0
+        while k < len(allf):
+            if allf[k] in det_at:
+                k += 1
+                continue
+            j = k
+            while j < len(allf) and allf[j] not in det_at:
+                j += 1
+            gap_len[k:j] = j - k
+            k = j
+        # typical box size relative to the expected box: the track's 75th percentile of area ratios
+        exp = {}
+        for k, f in enumerate(allf):
+            if cams.ok[int(f)]:
+                exp[int(f)] = cams.box_of(int(f), path[k], yaw[k], dims)
+        ratio = {f: boxes[i][2] * boxes[i][3] / max(_clip(exp[f][0], W, H)[2] * _clip(exp[f][0], W, H)[3], 1e-6)
+                 for f, i in det_at.items() if f in exp}
+        usual = float(np.percentile(list(ratio.values()), 75)) if ratio else 1.0
+        for k, f in enumerate(allf):
+            f = int(f)
+            if not cams.ok[f]:
+                continue
+            exp_box, zc = exp[f]
+            ev = []
+            if f in det_at:
+                i = det_at[f]
+                b = boxes[i]
+                src, did = "detected", int(i)
+                if ratio[f] < cfg.cut_ratio * usual:
+                    ev.append("cut")
+            else:
+                src, did = "interpolated", -1
+                b = _interp_box(f, fr, boxes[ids], exp_box, cams, path, yaw, dims, allf, W, H)
+                if gap_len[k] >= cfg.min_gap_for_occlusion:
+                    ev.append("gap")
+            if _depth_occluded(depth, f, exp_box, zc, cfg, W, H):
+                ev.append("depth")
+            if b[2] <= 0.5 or b[3] <= 0.5:
+                continue
+            rows["track_id"].append(tid)
+            rows["frame"].append(f)
+            rows["x"].append(b[0]), rows["y"].append(b[1]), rows["w"].append(b[2]), rows["h"].append(b[3])
+            rows["source"].append(src)
+            rows["det_id"].append(did)
+            rows["evidence"].append("+".join(ev))
+            rows["occluded"].append(bool(ev))
+            rows["ground_xy"].append(path[k])
+            rows["class_id"].append(c)
+            per_frame_rows.setdefault(f, []).append(len(rows["frame"]) - 1)
+    _overlap_evidence(rows, per_frame_rows, cams)
+    rows["ground_xy"] = np.array(rows["ground_xy"], float).reshape(-1, 2)
+    for k in ("x", "y"):
+        rows[k] = np.clip(np.array(rows[k], float), 0, None)
+    rows["w"] = np.minimum(np.array(rows["w"]), W - rows["x"])
+    rows["h"] = np.minimum(np.array(rows["h"]), H - rows["y"])
+    schema.write_parquet(rows, "tracks", layout.tracks)
+    occ_tracks = len({t for t, o in zip(rows["track_id"], rows["occluded"]) if o})
+    report = {"moving_tracks": kept, "occluded_tracks": occ_tracks, "stationary_tracks": stationary,
+              "rows": len(rows["frame"]), "occluded_rows": int(sum(rows["occluded"])),
+              "interpolated_rows": int(sum(s == "interpolated" for s in rows["source"]))}
+    atomic_write_text(layout.tracks_report, json.dumps(report, indent=2))
+    info(f"  {kept} moving tracks ({occ_tracks} occluded at some point), {len(stationary)} stationary dropped; "
+         f"{report['rows']} rows, {report['interpolated_rows']} interpolated, {report['occluded_rows']} occluded")
+    return layout.tracks
+
+
+def _moving_median(t: np.ndarray, v: np.ndarray, half: int) -> np.ndarray:
+    return np.array([np.median(v[max(0, i - half): i + half + 1]) for i in range(len(v))])
+
+
+def _hold(yaw: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Carry the last reliable heading through stops."""
+    out = yaw.copy()
+    if not ok.any():
+        return out
+    last = yaw[np.argmax(ok)]
+    for i in range(len(yaw)):
+        if ok[i]:
+            last = yaw[i]
+        out[i] = last
+    return out
+
+
+def _clip(b, W, H):
+    x0, y0 = max(b[0], 0), max(b[1], 0)
+    x1, y1 = min(b[0] + b[2], W), min(b[1] + b[3], H)
+    return np.array([x0, y0, max(x1 - x0, 0), max(y1 - y0, 0)])
+
+
+def _interp_box(f, fr, bx, exp_box, cams, path, yaw, dims, allf, W, H):
+    """Box across a gap: the expected box at the interpolated ground position, scaled like the neighbouring boxes."""
+    k0 = np.searchsorted(fr, f) - 1
+    k1 = k0 + 1
+    ratios = []
+    for k in (k0, k1):
+        ff = int(fr[k])
+        e, _ = cams.box_of(ff, path[ff - allf[0]], yaw[ff - allf[0]], dims)
+        ratios.append((bx[k][2] / max(e[2], 1e-6), bx[k][3] / max(e[3], 1e-6)))
+    a = (f - fr[k0]) / (fr[k1] - fr[k0])
+    rw = (1 - a) * ratios[0][0] + a * ratios[1][0]
+    rh = (1 - a) * ratios[0][1] + a * ratios[1][1]
+    cx, cy = exp_box[0] + exp_box[2] / 2, exp_box[1] + exp_box[3] / 2
+    w, h = exp_box[2] * min(max(rw, 0.5), 1.5), exp_box[3] * min(max(rh, 0.5), 1.5)
+    return _clip(np.array([cx - w / 2, cy - h / 2, w, h]), W, H)
+
+
+def _depth_occluded(depth: DepthMaps, f, box, zc, cfg: Config, W, H) -> bool:
+    b = _clip(box, W, H)
+    if b[2] < 1 or b[3] < 1:
+        return False
+    u = b[0] + (np.arange(7) + 0.5) / 7 * b[2]
+    v = b[1] + (np.arange(7) + 0.5) / 7 * b[3]
+    uv = np.stack(np.meshgrid(u, v), -1).reshape(-1, 2)
+    try:
+        d = depth.at(f, uv)
+    except KeyError:
+        return False
+    occ = np.isfinite(d) & (d < zc - cfg.depth_margin_m)
+    return bool(occ.mean() >= cfg.depth_min_fraction)
+
+
+def _overlap_evidence(rows, per_frame, cams) -> None:
+    """A box overlapped by another track's box whose object is nearer the camera is (partly) occluded."""
+    for f, idx in per_frame.items():
+        if len(idx) < 2:
+            continue
+        C = -cams.R[f].T @ cams.t[f]
+        for a in idx:
+            for b in idx:
+                if a == b:
+                    continue
+                ba = np.array([rows[k][a] for k in ("x", "y", "w", "h")])
+                bb = np.array([rows[k][b] for k in ("x", "y", "w", "h")])
+                ix = max(0, min(ba[0] + ba[2], bb[0] + bb[2]) - max(ba[0], bb[0]))
+                iy = max(0, min(ba[1] + ba[3], bb[1] + bb[3]) - max(ba[1], bb[1]))
+                if ix * iy > 0.15 * ba[2] * ba[3]:
+                    da = np.linalg.norm(np.r_[rows["ground_xy"][a], 0] - C)
+                    db = np.linalg.norm(np.r_[rows["ground_xy"][b], 0] - C)
+                    if db < da:
+                        rows["evidence"][a] = "+".join(x for x in (rows["evidence"][a], "overlap") if x)
+                        rows["occluded"][a] = True

@@ -1,0 +1,164 @@
+"""Appearance models: online discriminative correlation filters that return a dense score map.
+
+The contract every appearance model follows (open for learned trackers such as
+ATOM/DiMP): ``init(image, box)``; ``score(image, centre, size) -> ScoreMap``
+(a dense similarity map over a search area around ``centre``, its mapping from
+map cells to image pixels, the best box and a confidence); ``update(image,
+centre, size)`` learns at a position the caller chooses — the particle filters
+override the model's own maximum with their estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DCFParams:
+    """Hand-crafted-feature DCF preset (every parameter documented where it is declared)."""
+
+    search_scale: float = 4.0
+    """Search area side = search_scale x sqrt(w h) of the target."""
+    size: int = 64
+    """The search area is resampled to size x size cells."""
+    lam: float = 1e-2
+    """Ridge regularisation of the filter."""
+    learning_rate: float = 0.02
+    """Weight of a new frame in the running filter (0.01 in pytracking's defaults)."""
+    update_every: int = 1
+    """Learn every n-th valid frame."""
+    update_threshold: float = 0.35
+    """Only frames whose confidence reaches this are valid for learning."""
+    sigma_factor: float = 0.1
+    """Gaussian label width as a fraction of the target size (in cells)."""
+    scales: tuple[float, ...] = (0.96, 1.0, 1.04)
+    """Relative scales searched each frame."""
+    scale_smoothing: float = 0.3
+    """Weight of the newly found scale."""
+
+
+@dataclass
+class ScoreMap:
+    scores: np.ndarray  # (n, n) float32, ~1 at a perfect match
+    centre: np.ndarray  # image position of the map's centre cell
+    cell_px: float  # image pixels per map cell
+    box: np.ndarray  # (x, y, w, h) of the best position at the best scale
+    confidence: float
+
+    def to_pixels(self, ij: np.ndarray) -> np.ndarray:
+        """Map cells (row, col) -> image pixels (u, v)."""
+        n = self.scores.shape[0]
+        ij = np.atleast_2d(ij).astype(float)
+        return self.centre + (ij[:, ::-1] - n / 2) * self.cell_px
+
+    def at(self, uv: np.ndarray) -> np.ndarray:
+        """Bilinear score at image pixels (N, 2); 0 outside the map."""
+        n = self.scores.shape[0]
+        c = (np.asarray(uv, float) - self.centre) / self.cell_px + n / 2
+        x, y = c[:, 0], c[:, 1]
+        ok = (x >= 0) & (y >= 0) & (x <= n - 1) & (y <= n - 1)
+        x0 = np.clip(np.floor(x).astype(int), 0, n - 2)
+        y0 = np.clip(np.floor(y).astype(int), 0, n - 2)
+        fx, fy = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
+        s = self.scores
+        v = (s[y0, x0] * (1 - fx) * (1 - fy) + s[y0, x0 + 1] * fx * (1 - fy) + s[y0 + 1, x0] * (1 - fx) * fy
+             + s[y0 + 1, x0 + 1] * fx * fy)
+        return np.where(ok, v, 0.0)
+
+
+def features(patch: np.ndarray) -> np.ndarray:
+    """(C, n, n) float32: grey level, gradients, colour opponents; zero-mean per channel."""
+    p = patch.astype(np.float32) / 255.0
+    grey = cv2.cvtColor(p, cv2.COLOR_BGR2GRAY)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.sqrt(gx * gx + gy * gy)
+    lab = cv2.cvtColor(p, cv2.COLOR_BGR2Lab)
+    f = np.stack([grey, gx, gy, mag, lab[..., 1] / 50.0, lab[..., 2] / 50.0])
+    return f - f.mean(axis=(1, 2), keepdims=True)
+
+
+class DCF:
+    """Multi-channel discriminative correlation filter on hand-crafted features, with scale search."""
+
+    name = "dcf"
+
+    def __init__(self, params: DCFParams = DCFParams()):
+        self.p = params
+        n = params.size
+        self.window = np.outer(np.hanning(n), np.hanning(n)).astype(np.float32)
+        self.frames_seen = 0
+
+    def _patch(self, image, centre, side):
+        n = self.p.size
+        s = side / n
+        M = np.array([[s, 0, centre[0] - side / 2], [0, s, centre[1] - side / 2]], np.float32)
+        return cv2.warpAffine(image, M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+
+    def _feat(self, image, centre, side):
+        return np.fft.fft2(self._feature_map(self._patch(image, centre, side)) * self.window)
+
+    def _feature_map(self, patch):
+        return features(patch)
+
+    def init(self, image: np.ndarray, box) -> None:
+        x, y, w, h = box
+        self.size = np.array([w, h], float)
+        self.centre = np.array([x + w / 2, y + h / 2])
+        n = self.p.size
+        side = self.p.search_scale * np.sqrt(w * h)
+        sig = self.p.sigma_factor * n / self.p.search_scale
+        yy, xx = np.mgrid[0:n, 0:n] - n // 2
+        g = np.exp(-0.5 * (xx ** 2 + yy ** 2) / sig ** 2)
+        self.Y = np.fft.fft2(np.fft.ifftshift(g))
+        X = self._feat(image, self.centre, side)
+        self.A = self.Y[None] * np.conj(X)
+        self.B = (X * np.conj(X)).real.sum(0) + self.p.lam
+        self.peak0 = 1.0
+        s = self._respond(X)
+        self.peak0 = float(s.max()) or 1.0
+
+    def _respond(self, X):
+        R = np.fft.ifft2((self.A * X).sum(0) / self.B).real
+        return np.fft.fftshift(R) / self.peak0
+
+    def score(self, image: np.ndarray, centre=None, size=None) -> ScoreMap:
+        centre = self.centre if centre is None else np.asarray(centre, float)
+        size = self.size if size is None else np.asarray(size, float)
+        best = None
+        for sc in self.p.scales:
+            side = self.p.search_scale * np.sqrt(size[0] * size[1]) * sc
+            s = self._respond(self._feat(image, centre, side)).astype(np.float32)
+            pk = float(s.max())
+            if best is None or pk > best[0]:
+                best = (pk, s, side, sc)
+        pk, s, side, sc = best
+        n = self.p.size
+        i, j = np.unravel_index(np.argmax(s), s.shape)
+        cell = side / n
+        pos = centre + (np.array([j, i]) - n / 2) * cell
+        new_size = size * (1 - self.p.scale_smoothing + self.p.scale_smoothing * sc)
+        box = np.r_[pos - new_size / 2, new_size]
+        return ScoreMap(s, centre.copy(), cell, box, float(np.clip(pk, 0, 1.5)))
+
+    def update(self, image: np.ndarray, centre, size, confidence: float) -> None:
+        """Learn at the given position (the caller's estimate), only from valid frames."""
+        self.centre = np.asarray(centre, float)
+        self.size = np.asarray(size, float)
+        if confidence < self.p.update_threshold:
+            return
+        self.frames_seen += 1
+        if self.frames_seen % self.p.update_every:
+            return
+        side = self.p.search_scale * np.sqrt(self.size[0] * self.size[1])
+        X = self._feat(image, self.centre, side)
+        eta = self.p.learning_rate
+        self.A = (1 - eta) * self.A + eta * self.Y[None] * np.conj(X)
+        self.B = (1 - eta) * self.B + eta * ((X * np.conj(X)).real.sum(0) + self.p.lam)
+
+
+APPEARANCE = {"dcf": (DCF, DCFParams())}

@@ -1,0 +1,63 @@
+"""Long-term evaluation: the paper's protocol (SPEC §6) and, as an option, VOT's long-term protocol."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes (N, 4) x, y, w, h; NaN rows count as empty (IoU 0)."""
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    x0 = np.maximum(a[:, 0], b[:, 0])
+    y0 = np.maximum(a[:, 1], b[:, 1])
+    x1 = np.minimum(a[:, 0] + a[:, 2], b[:, 0] + b[:, 2])
+    y1 = np.minimum(a[:, 1] + a[:, 3], b[:, 1] + b[:, 3])
+    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    union = a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter
+    out = np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+    return np.nan_to_num(out, nan=0.0)
+
+
+def curves(gt: np.ndarray, gt_present: np.ndarray, pred: np.ndarray, conf: np.ndarray, taus: np.ndarray):
+    """Paper protocol for one object: Pr(τ), Re(τ), F(τ).
+
+    Pr(τ): mean IoU over frames where both A_t (conf >= τ) and G_t are non-empty;
+    Re(τ): mean IoU over frames where G_t is non-empty (A_t empty counts 0).
+    """
+    ov = iou(gt, pred)
+    Pr, Re = np.zeros(len(taus)), np.zeros(len(taus))
+    ng = gt_present.sum()
+    for k, t in enumerate(taus):
+        rep = conf >= t
+        both = rep & gt_present
+        Pr[k] = ov[both].mean() if both.any() else 0.0
+        Re[k] = (ov * both).sum() / ng if ng else 0.0
+    F = np.where(Pr + Re > 0, 2 * Pr * Re / np.where(Pr + Re > 0, Pr + Re, 1), 0.0)
+    return Pr, Re, F
+
+
+def f_max(gt, gt_present, pred, conf) -> float:
+    taus = np.unique(np.r_[conf, -np.inf])
+    return float(curves(gt, gt_present, pred, conf, taus)[2].max())
+
+
+def vot_lt(objects: list[tuple], n_thresholds: int = 100) -> dict:
+    """VOT long-term protocol: precision counts every reported frame (target absent included, IoU 0 there);
+    thresholds are drawn from the pooled confidences of all objects; Pr/Re averaged over objects per τ."""
+    pooled = np.concatenate([o[3] for o in objects])
+    taus = np.unique(np.quantile(pooled, np.linspace(0, 1, n_thresholds)))
+    P = np.zeros((len(objects), len(taus)))
+    R = np.zeros_like(P)
+    for i, (gt, present, pred, conf) in enumerate(objects):
+        ov = np.where(present, iou(gt, pred), 0.0)
+        for k, t in enumerate(taus):
+            rep = conf >= t
+            P[i, k] = ov[rep].mean() if rep.any() else np.nan
+            R[i, k] = ov[rep & present].sum() / max(present.sum(), 1)
+    Pr = np.nanmean(np.where(np.isnan(P), np.nan, P), axis=0) if len(objects) else np.zeros(len(taus))
+    Pr = np.nan_to_num(Pr)
+    Re = R.mean(0)
+    F = np.where(Pr + Re > 0, 2 * Pr * Re / np.where(Pr + Re > 0, Pr + Re, 1), 0.0)
+    k = int(np.argmax(F))
+    return {"F": float(F[k]), "precision": float(Pr[k]), "recall": float(Re[k]), "threshold": float(taus[k]),
+            "curve": {"tau": taus.tolist(), "precision": Pr.tolist(), "recall": Re.tolist(), "F": F.tolist()}}

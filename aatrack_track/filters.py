@@ -1,0 +1,252 @@
+"""The three tracker variants over any appearance model: original, 2D particle filter, 3D particle filter.
+
+Particle operations are vectorised over particles. Every parameter lives in a typed preset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from aatrack_core.vehicles import CLASS_DIMS
+
+from .appearance import ScoreMap
+
+
+@dataclass(frozen=True)
+class PF2DParams:
+    particles: int = 400
+    pos_noise_frac: float = 0.08
+    """Position noise per frame as a fraction of the target size."""
+    vel_noise_frac: float = 0.04
+    redistribute: float = 0.1
+    """Fraction of particles redistributed uniformly over the search area when visible."""
+    neff_frac: float = 0.5
+    """Resample when N_eff falls below this fraction of the particles."""
+    flat_peak: float = 0.3
+    """The score map is flat (target not found) when its peak is below this."""
+    cluster_radius_frac: float = 0.6
+    """Particles within this fraction of the target size of a cluster seed belong to it."""
+
+
+@dataclass(frozen=True)
+class PF3DParams:
+    particles: int = 500
+    pos_noise_m: float = 0.25
+    """Gaussian noise on the two ground axes per frame (metres)."""
+    vel_noise_m: float = 0.12
+    """Gaussian noise on the ground velocity per frame (metres per frame)."""
+    redistribute: float = 0.1
+    neff_frac: float = 0.5
+    occlusion_margin_m: float = 2.0
+    """A particle is occluded when the depth map is this much nearer than the particle."""
+    occluded_fraction: float = 0.5
+    """The object is occluded when at least this fraction of its cluster's particles are occluded (50 % rule)."""
+    flat_peak: float = 0.3
+    """Flat-score rule: peak below this means no target in view."""
+    flat_spread: float = 0.25
+    """Flat-score rule: more than this fraction of the map above half its peak means a widely spread score."""
+    reappear_score: float = 0.45
+    """Score needed near the expected position to accept the object as visible again."""
+    cluster_radius_frac: float = 0.6
+
+
+def stratified_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    n = len(w)
+    u = (np.arange(n) + rng.random(n)) / n
+    c = np.cumsum(w)
+    c[-1] = 1.0
+    return np.searchsorted(c, u)
+
+
+def clusters(uv: np.ndarray, w: np.ndarray, radius: float, max_clusters: int = 6) -> list[np.ndarray]:
+    """Greedy weighted clustering in image space: seeds by weight, members within radius."""
+    left = np.ones(len(uv), bool)
+    out = []
+    order = np.argsort(-w)
+    for _ in range(max_clusters):
+        cand = order[left[order]]
+        if len(cand) == 0:
+            break
+        seed = uv[cand[0]]
+        m = left & (np.linalg.norm(uv - seed, axis=1) <= radius)
+        out.append(np.flatnonzero(m))
+        left &= ~m
+    if left.any():
+        out.append(np.flatnonzero(left))
+    return out
+
+
+def flat(sm: ScoreMap, peak: float, spread: float) -> bool:
+    s = sm.scores
+    pk = float(s.max())
+    return pk < peak or float((s > 0.5 * pk).mean()) > spread
+
+
+class Original:
+    """The appearance model alone: position = maximum of its score map."""
+
+    def __init__(self, model, seq, rng, params=None):
+        self.m, self.seq = model, seq
+
+    def init(self, f, box):
+        self.m.init(self.seq.image(f), box)
+
+    def step(self, f):
+        img = self.seq.image(f)
+        sm = self.m.score(img)
+        b = sm.box
+        self.m.update(img, b[:2] + b[2:] / 2, b[2:], sm.confidence)
+        return b, sm.confidence, {"score": sm}
+
+
+class PF2D:
+    """Particle filter in image space over the score map (multi-modal: clusters, closest to the last estimate)."""
+
+    def __init__(self, model, seq, rng, params: PF2DParams = PF2DParams()):
+        self.m, self.seq, self.rng, self.p = model, seq, rng, params
+
+    def init(self, f, box):
+        self.m.init(self.seq.image(f), box)
+        c = np.array([box[0] + box[2] / 2, box[1] + box[3] / 2])
+        self.size = np.array(box[2:], float)
+        self.X = np.column_stack([np.tile(c, (self.p.particles, 1)), np.zeros((self.p.particles, 2))])
+        self.est = c
+        self.w = np.full(self.p.particles, 1.0 / self.p.particles)
+
+    def step(self, f):
+        p, rng = self.p, self.rng
+        img = self.seq.image(f)
+        sz = float(np.sqrt(self.size.prod()))
+        n = len(self.X)
+        self.X[:, :2] += self.X[:, 2:] + rng.normal(0, p.pos_noise_frac * sz, (n, 2))
+        self.X[:, 2:] += rng.normal(0, p.vel_noise_frac * sz, (n, 2))
+        pred = np.average(self.X[:, :2], axis=0, weights=self.w)
+        sm = self.m.score(img, pred, self.size)
+        if flat(sm, p.flat_peak, 1.0):  # target not visible: keep predicting
+            self.est = pred
+            box = np.r_[pred - self.size / 2, self.size]
+            return box, sm.confidence * 0.5, {"score": sm, "particles": self.X[:, :2], "occluded": True}
+        k = int(p.redistribute * n)
+        idx = rng.choice(n, k, replace=False)
+        half = sm.scores.shape[0] / 2 * sm.cell_px
+        self.X[idx, :2] = sm.centre + rng.uniform(-half, half, (k, 2))
+        self.X[idx, 2:] = 0
+        like = np.clip(sm.at(self.X[:, :2]), 0, None) + 1e-6
+        self.w = self.w * like
+        self.w /= self.w.sum()
+        if 1.0 / np.sum(self.w ** 2) < p.neff_frac * n:
+            j = stratified_resample(self.w, rng)
+            self.X = self.X[j]
+            self.w = np.full(n, 1.0 / n)
+        cl = clusters(self.X[:, :2], self.w, p.cluster_radius_frac * sz)
+        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - self.est))
+        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
+        self.size = sm.box[2:]
+        conf = float(sm.at(self.est[None])[0])
+        self.m.update(img, self.est, self.size, conf)
+        return np.r_[self.est - self.size / 2, self.size], conf, {"score": sm, "particles": self.X[:, :2],
+                                                                  "occluded": False}
+
+
+class PF3D:
+    """Particle filter on the ground plane with depth-based occlusion handling (SPEC §5)."""
+
+    def __init__(self, model, seq, rng, params: PF3DParams = PF3DParams()):
+        self.m, self.seq, self.rng, self.p = model, seq, rng, params
+
+    def init(self, f, box, class_id: int = 1):
+        self.m.init(self.seq.image(f), box)
+        self.hz = CLASS_DIMS.get(class_id, CLASS_DIMS[1])[2] / 2
+        c = np.array([box[0] + box[2] / 2, box[1] + box[3] / 2])
+        self.s_prev = self.seq.to_ground(f, c, self.hz)[0]  # s_{-1}
+        self.size = np.array(box[2:], float)
+        _, z = self.seq.project(f, self.s_prev, self.hz)
+        self.size_z = self.size * z[0]  # size x depth is constant for a rigid object
+        self.X = None
+        self.occluded = False
+        self.est = self.s_prev
+
+    def _search_ground(self, f, centre_uv, sm_half, k):
+        uv = centre_uv + self.rng.uniform(-sm_half, sm_half, (k, 2))
+        return self.seq.to_ground(f, uv, self.hz)
+
+    def step(self, f):
+        p, rng = self.p, self.rng
+        img = self.seq.image(f)
+        n = p.particles
+        if self.X is None:  # second frame: spread over the projected search area, weight, resample -> s_0
+            uv0, _ = self.seq.project(f, self.s_prev, self.hz)
+            sm = self.m.score(img, uv0[0], self.size)
+            half = sm.scores.shape[0] / 2 * sm.cell_px
+            G = self._search_ground(f, uv0[0], half, n)
+            uv, _ = self.seq.project(f, G, self.hz)
+            w = np.clip(sm.at(uv), 0, None) + 1e-6
+            w /= w.sum()
+            j = stratified_resample(w, rng)
+            s0 = G[j].mean(0)
+            self.X = np.column_stack([G[j], np.tile(s0 - self.s_prev, (n, 1))])
+            self.w = np.full(n, 1.0 / n)
+            self.est = s0
+            return self._output(f, sm, s0, False)
+        # predict: constant velocity, noise on the two ground axes, nothing along the normal
+        self.X[:, :2] += self.X[:, 2:] + rng.normal(0, p.pos_noise_m, (n, 2))
+        self.X[:, 2:] += rng.normal(0, p.vel_noise_m, (n, 2))
+        uv, z = self.seq.project(f, self.X[:, :2], self.hz)
+        pred = np.average(self.X[:, :2], axis=0, weights=self.w)
+        puv, pz = self.seq.project(f, pred, self.hz)
+        size = self.size_z / max(pz[0], 1e-3)
+        sm = self.m.score(img, puv[0], size)
+        # depth-based occlusion test on the cluster nearest the previous estimate
+        d = self.seq.depth.at(f, uv)
+        occ_p = np.isfinite(d) & (d < z - p.occlusion_margin_m)
+        sz = float(np.sqrt(size.prod()))
+        cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
+        euv, _ = self.seq.project(f, self.est, self.hz)
+        near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c]) - euv[0]))
+        occ_frac = float(np.average(occ_p[near], weights=self.w[near]))
+        is_flat = flat(sm, p.flat_peak, p.flat_spread)
+        if self.occluded:
+            near_score = float(sm.at(puv)[0])
+            visible_again = occ_frac < p.occluded_fraction and max(near_score, sm.confidence) >= p.reappear_score
+            self.occluded = not visible_again
+        else:
+            self.occluded = occ_frac >= p.occluded_fraction or is_flat
+        if self.occluded:  # use the prediction
+            self.est = pred
+            return self._output(f, sm, pred, True, particles=uv)
+        k = int(p.redistribute * n)
+        idx = rng.choice(n, k, replace=False)
+        half = sm.scores.shape[0] / 2 * sm.cell_px
+        self.X[idx, :2] = self._search_ground(f, puv[0], half, k)
+        self.X[idx, 2:] = np.average(self.X[:, 2:], axis=0, weights=self.w)
+        uv, z = self.seq.project(f, self.X[:, :2], self.hz)
+        like = np.clip(sm.at(uv), 0, None) + 1e-6
+        self.w = self.w * like
+        self.w /= self.w.sum()
+        if 1.0 / np.sum(self.w ** 2) < p.neff_frac * n:
+            j = stratified_resample(self.w, rng)
+            self.X = self.X[j]
+            self.w = np.full(n, 1.0 / n)
+            uv = uv[j]
+        cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
+        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - pred))
+        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
+        return self._output(f, sm, self.est, False, particles=uv)
+
+    def _output(self, f, sm: ScoreMap, xy, occluded, particles=None):
+        uv, z = self.seq.project(f, xy, self.hz)
+        size = self.size_z / max(z[0], 1e-3)
+        # the appearance model's own scale estimate refines the size slowly
+        if not occluded:
+            self.size_z = 0.9 * self.size_z + 0.1 * sm.box[2:] * z[0]
+        conf = float(sm.at(uv)[0])
+        if not occluded:
+            self.m.update(self.seq.image(f), uv[0], size, conf)
+        else:
+            conf *= 0.5
+        return np.r_[uv[0] - size / 2, size], conf, {"score": sm, "particles": particles, "occluded": occluded}
+
+
+VARIANTS = {"original": Original, "2d": PF2D, "3d": PF3D}

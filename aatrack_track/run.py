@@ -1,0 +1,180 @@
+"""Run tracker variants over the objects of built sequences and write the results table (paper Table 1 shape)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing as mp
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aatrack_core import manifest as mf
+from aatrack_core.fsutil import atomic_write_text
+from aatrack_core.ui import progress
+
+from .appearance import APPEARANCE
+from .evaluate import curves, f_max, vot_lt
+from .filters import VARIANTS
+from .sequence import Sequence
+
+PAPER = {  # f_final (std), sequence 0 / sequence 1 (ATOM, DiMP)
+    "original": {"ATOM": ((0.625, 0.233), (0.577, 0.232)), "DiMP": ((0.593, 0.239), (0.579, 0.239))},
+    "2d": {"ATOM": ((0.641, 0.223), (0.605, 0.242)), "DiMP": ((0.663, 0.201), (0.625, 0.235))},
+    "3d": {"ATOM": ((0.684, 0.193), (0.691, 0.179)), "DiMP": ((0.715, 0.161), (0.701, 0.143))},
+}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    runs: int = 5
+    """Runs per tracker and object (the particle filters are random)."""
+    variants: tuple[str, ...] = ("original", "2d", "3d")
+    appearance: tuple[str, ...] = ("dcf",)
+    min_frames: int = 10
+    """Objects annotated in fewer frames are skipped."""
+    seed: int = 0
+    workers: int = 0
+    """Processes; 0 = one per core."""
+
+
+_SEQ: dict = {}
+
+
+def _sequence(name: str, root: str) -> Sequence:
+    key = (name, root)
+    if key not in _SEQ:
+        _SEQ[key] = Sequence(mf.load(name), Path(root))
+    return _SEQ[key]
+
+
+def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: int, keep_debug: bool = False) -> dict:
+    obj = seq.object(tid)
+    cls, params = APPEARANCE[appearance]
+    rng = np.random.default_rng(seed)
+    tr = VARIANTS[variant](cls(params), seq, rng)
+    fr, boxes = obj["frames"], obj["boxes"]
+    if variant == "3d":
+        tr.init(int(fr[0]), boxes[0], obj["class_id"])
+    else:
+        tr.init(int(fr[0]), boxes[0])
+    pred, conf, dbg = [], [], []
+    for f in fr[1:]:
+        b, c, d = tr.step(int(f))
+        pred.append(b)
+        conf.append(c)
+        if keep_debug:
+            dbg.append(d)
+    gt = boxes[1:]
+    present = ~obj["occluded"][1:]
+    out = {"frames": fr[1:], "gt": gt, "present": present, "pred": np.array(pred).reshape(-1, 4),
+           "conf": np.array(conf, float)}
+    if keep_debug:
+        out["debug"] = dbg
+    return out
+
+
+def _job(args):
+    name, root, tid, variant, appearance, seed = args
+    seq = _sequence(name, root)
+    r = track_object(seq, tid, variant, appearance, seed)
+    return (name, tid, variant, appearance, seed, f_max(r["gt"], r["present"], r["pred"], r["conf"]),
+            r["gt"], r["present"], r["pred"], r["conf"])
+
+
+def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir: Path | None = None) -> dict:
+    jobs = []
+    for name in names:
+        seq = _sequence(name, str(root))
+        for tid in seq.objects():
+            o = seq.object(tid)
+            if len(o["frames"]) < cfg.min_frames or o["present"].sum() == 0 if "present" in o else len(o["frames"]) < cfg.min_frames:
+                continue
+            for v in cfg.variants:
+                for a in cfg.appearance:
+                    for r in range(cfg.runs):
+                        jobs.append((name, str(root), tid, v, a, cfg.seed + 1000 * r + tid))
+    workers = cfg.workers or min(os.cpu_count() or 1, 2)
+    results = []
+    if workers > 1:
+        with mp.get_context("fork").Pool(workers) as pool:
+            for r in progress(pool.imap_unordered(_job, jobs, chunksize=2), "tracking", total=len(jobs)):
+                results.append(r)
+    else:
+        for j in progress(jobs, "tracking"):
+            results.append(_job(j))
+    summary = {}
+    for name in names:
+        for v in cfg.variants:
+            for a in cfg.appearance:
+                fm = [r[5] for r in results if r[0] == name and r[2] == v and r[3] == a]
+                objs = [(r[6], r[7], r[8], r[9]) for r in results if r[0] == name and r[2] == v and r[3] == a]
+                vot = vot_lt(objs) if objs else {}
+                summary.setdefault(name, {}).setdefault(v, {})[a] = {
+                    "f_final": float(np.mean(fm)) if fm else float("nan"), "std": float(np.std(fm)) if fm else float("nan"),
+                    "objects": len({r[1] for r in results if r[0] == name}), "runs": cfg.runs,
+                    "vot_lt_F": vot.get("F", float("nan")),
+                }
+    table = {"config": asdict(cfg), "sequences": names, "results": summary,
+             "per_object": [{"sequence": r[0], "object": int(r[1]), "variant": r[2], "appearance": r[3],
+                             "seed": int(r[4]), "f_max": r[5]} for r in results]}
+    if out_dir is not None:
+        write_tables(table, out_dir)
+    return table
+
+
+def write_tables(table: dict, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "results.json", json.dumps(table, indent=1))
+    names = table["sequences"]
+    res = table["results"]
+    apps = table["config"]["appearance"]
+    lines = ["| variant | " + " | ".join(f"{a} {n}" for a in apps for n in names) + " |",
+             "|---|" + "---|" * (len(apps) * len(names))]
+    for v in table["config"]["variants"]:
+        cells = [f"{res[n][v][a]['f_final']:.3f} ({res[n][v][a]['std']:.3f})" for a in apps for n in names]
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    lines += ["", "f_final (std over objects and runs), paper protocol (SPEC §6). Paper's Table 1 (ATOM / DiMP, seq 0 / seq 1):", ""]
+    for v, d in PAPER.items():
+        lines.append(f"- {v}: ATOM {d['ATOM'][0][0]} / {d['ATOM'][1][0]}, DiMP {d['DiMP'][0][0]} / {d['DiMP'][1][0]}")
+    atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
+    with open(out / "results.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["sequence", "variant", "appearance", "f_final", "std", "objects", "runs", "vot_lt_F"])
+        for n in names:
+            for v in table["config"]["variants"]:
+                for a in apps:
+                    r = res[n][v][a]
+                    w.writerow([n, v, a, f"{r['f_final']:.4f}", f"{r['std']:.4f}", r["objects"], r["runs"], f"{r['vot_lt_F']:.4f}"])
+    _plot(table, out / "f_curves.png")
+
+
+def _plot(table: dict, path: Path) -> None:
+    """Bar chart of f_final per variant and sequence (cv2; no plotting library needed)."""
+    import cv2
+
+    res, names, apps = table["results"], table["sequences"], table["config"]["appearance"]
+    variants = table["config"]["variants"]
+    W, H = 200 + 180 * len(names) * len(apps), 420
+    img = np.full((H, W, 3), 255, np.uint8)
+    cols = {"original": (90, 90, 200), "2d": (80, 170, 80), "3d": (200, 120, 40)}
+    x = 80
+    for n in names:
+        for a in apps:
+            for k, v in enumerate(variants):
+                f = res[n][v][a]["f_final"]
+                if np.isfinite(f):
+                    h = int(f * 300)
+                    cv2.rectangle(img, (x + 45 * k, 360 - h), (x + 45 * k + 38, 360), cols.get(v, (0, 0, 0)), -1)
+                    cv2.putText(img, f"{f:.2f}", (x + 45 * k, 352 - h), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+            cv2.putText(img, f"{n} {a}", (x, 390), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+            x += 180
+    for k, v in enumerate(variants):
+        cv2.putText(img, v, (W - 110, 40 + 22 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.55, cols.get(v, (0, 0, 0)), 2)
+    cv2.putText(img, "f_final per variant (paper protocol)", (10, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
+    cv2.imwrite(str(path), img)
+
+
+__all__ = ["RunConfig", "run_all", "track_object", "curves"]

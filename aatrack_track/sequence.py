@@ -1,0 +1,68 @@
+"""A built sequence as the tracker sees it: frames, ground-truth tracks, cameras, depth. Artifacts only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from aatrack_core import manifest as mf
+from aatrack_core import schema
+from aatrack_core.depth import DepthMaps
+from aatrack_core.errors import AatrackError
+from aatrack_core.geometry import intrinsics_matrix, pixel_to_plane, project, qvec_to_rotmat
+from aatrack_core.layout import Layout
+
+
+class Sequence:
+    def __init__(self, manifest: mf.Manifest, root: Path):
+        self.manifest = manifest
+        self.layout = Layout(Path(root), manifest.name)
+        lay = self.layout
+        for p in (lay.frames, lay.tracks, lay.poses, lay.depth_index):
+            if not p.exists():
+                raise AatrackError(f"{p} is missing: build the sequence first (aatrack build {manifest.name})")
+        self.frames = schema.read_parquet(lay.frames, "frames").to_pydict()
+        self.tracks = schema.read_parquet(lay.tracks, "tracks").to_pydict()
+        poses = schema.read_parquet(lay.poses, "poses").to_pydict()
+        self.registered = np.array(poses["registered"])
+        self.R = [qvec_to_rotmat(q) if r else None for q, r in zip(poses["qvec"], poses["registered"])]
+        self.t = [np.asarray(t) for t in poses["tvec"]]
+        self.K = [intrinsics_matrix(*v) for v in zip(poses["fx"], poses["fy"], poses["cx"], poses["cy"])]
+        self.depth = DepthMaps(lay.depth, cache_frames=16)
+        _, self.image_dir = mf.input_paths(manifest, lay)
+        self.size = (self.frames["width"][0], self.frames["height"][0])
+        self._cache: dict[int, np.ndarray] = {}
+
+    def image(self, f: int) -> np.ndarray:
+        im = self._cache.get(f)
+        if im is None:
+            im = cv2.imread(str(self.image_dir / self.frames["image_name"][f]))
+            if im is None:
+                raise AatrackError(f"{self.image_dir / self.frames['image_name'][f]}: cannot read frame {f}")
+            self._cache[f] = im
+        return im
+
+    def objects(self) -> list[int]:
+        return sorted(set(self.tracks["track_id"]))
+
+    def object(self, tid: int) -> dict:
+        """frames, boxes (N, 4), occluded (N,), class id of one track."""
+        idx = [i for i, t in enumerate(self.tracks["track_id"]) if t == tid]
+        return {
+            "frames": np.array([self.tracks["frame"][i] for i in idx]),
+            "boxes": np.array([[self.tracks[k][i] for k in ("x", "y", "w", "h")] for i in idx], float),
+            "occluded": np.array([self.tracks["occluded"][i] for i in idx]),
+            "class_id": self.tracks["class_id"][idx[0]],
+        }
+
+    # camera helpers (ground frame)
+    def to_ground(self, f: int, uv: np.ndarray, height: float) -> np.ndarray:
+        X, _ = pixel_to_plane(self.K[f], self.R[f], self.t[f], np.atleast_2d(uv), (0.0, 0.0, 1.0, height))
+        return X[:, :2]
+
+    def project(self, f: int, xy: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
+        xy = np.atleast_2d(xy)
+        X = np.column_stack([xy, np.full(len(xy), height)])
+        return project(self.K[f], self.R[f], self.t[f], X)
