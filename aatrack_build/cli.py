@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from aatrack_core import manifest as mf
-from aatrack_core.errors import AatrackError
+from aatrack_core.errors import AatrackError, ConfigError
 from aatrack_core.ui import console, out
 
 app = typer.Typer(
@@ -81,6 +81,59 @@ def status(seqs: SeqArg, verify: Annotated[bool, typer.Option(help="Re-read ever
             c = colours.get(s.status, "white")
             t.add_row(s.stage, f"[{c}]{s.status}[/]", s.reason)
         out.print(t)
+
+
+@app.command(epilog="Example: aatrack check tiny   (builds what is missing first; exit 1 when a check fails)")
+def check(seqs: SeqArg, root: RootOpt = None):
+    """Data-quality checks of a built sequence: schemas, consistency, thresholds, errors against truth."""
+    for m in _manifests(seqs):
+        p = _pipeline(m, root)
+        p.run(until="check")
+        out.print(f"wrote {p.layout.quality} and {p.layout.dir / 'quality.txt'}")
+
+
+@app.command(epilog="Example: aatrack track all   |   aatrack track seq1 --object 3 --variant 3d --video out.mp4")
+def track(
+    seq: Annotated[str, typer.Argument(help="A built sequence, or 'all' for every built non-template sequence.")],
+    object_id: Annotated[Optional[int], typer.Option("--object", help="Track one object (track_id).")] = None,
+    variant: Annotated[Optional[str], typer.Option(help="original, 2d or 3d (default: all three).")] = None,
+    appearance: Annotated[Optional[str], typer.Option(help="Appearance model (default: all).")] = None,
+    runs: Annotated[int, typer.Option(help="Runs per tracker and object.")] = 5,
+    video: Annotated[Optional[Path], typer.Option(help="With --object: write an overlay video (boxes, particles).")] = None,
+    root: RootOpt = None,
+):
+    """Run tracker variants on built sequences and write the results table (Markdown, CSV, JSON, plot)."""
+    from aatrack_track.appearance import APPEARANCE
+    from aatrack_track.filters import VARIANTS
+    from aatrack_track.run import RunConfig, run_all
+
+    from .pipeline import DEFAULT_BUILD_ROOT
+
+    r = _root(root) or DEFAULT_BUILD_ROOT
+    variants = (variant,) if variant else tuple(VARIANTS)
+    apps = (appearance,) if appearance else tuple(APPEARANCE)
+    for v in variants:
+        if v not in VARIANTS:
+            raise ConfigError(f"unknown variant '{v}' (choose from {', '.join(VARIANTS)})")
+    if object_id is not None:
+        from aatrack_track.run import _sequence, track_object
+        from aatrack_track.evaluate import f_max
+        from aatrack_track.video import write_video
+
+        for v in variants:
+            res = track_object(_sequence(seq, str(r)), object_id, v, apps[0], 0, keep_debug=video is not None)
+            out.print(f"{seq} object {object_id} {v} {apps[0]}: f_max = {f_max(res['gt'], res['present'], res['pred'], res['conf']):.3f}")
+            if video is not None:
+                path = video if len(variants) == 1 else video.with_name(f"{video.stem}_{v}{video.suffix}")
+                write_video(_sequence(seq, str(r)), res, path)
+                out.print(f"wrote {path}")
+        return
+    names = [m.name for m in mf.all_manifests() if (r / m.name / "tracks.parquet").exists()] if seq == "all" else [seq]
+    if not names:
+        raise ConfigError(f"no built sequence under {r}: run `aatrack build seq0 seq1` first")
+    table = run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps), out_dir=r / "results")
+    out.print((r / "results" / "results.md").read_text())
+    out.print(f"wrote {r / 'results'}/results.md, results.csv, results.json, f_curves.png")
 
 
 @app.command("manifests", epilog="Example: aatrack manifests")

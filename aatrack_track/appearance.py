@@ -54,6 +54,24 @@ class ScoreMap:
         ij = np.atleast_2d(ij).astype(float)
         return self.centre + (ij[:, ::-1] - n / 2) * self.cell_px
 
+    def smoothed(self, sigma_px: float) -> "ScoreMap":
+        """The map blurred by a Gaussian of sigma_px image pixels (a likelihood with a usable slope), peak kept."""
+        sig = max(sigma_px / self.cell_px, 0.5)
+        s = cv2.GaussianBlur(np.clip(self.scores, 0, None), (0, 0), sig)
+        s *= max(float(self.scores.max()), 1e-6) / max(float(s.max()), 1e-6)
+        return ScoreMap(s, self.centre, self.cell_px, self.box, self.confidence)
+
+    def local_max(self, uv: np.ndarray, radius_px: float) -> float:
+        """Highest score within radius_px of an image position."""
+        n = self.scores.shape[0]
+        c = (np.asarray(uv, float).reshape(2) - self.centre) / self.cell_px + n / 2
+        r = max(radius_px / self.cell_px, 1.0)
+        x0, x1 = int(max(c[0] - r, 0)), int(min(c[0] + r + 1, n))
+        y0, y1 = int(max(c[1] - r, 0)), int(min(c[1] + r + 1, n))
+        if x1 <= x0 or y1 <= y0:
+            return 0.0
+        return float(self.scores[y0:y1, x0:x1].max())
+
     def at(self, uv: np.ndarray) -> np.ndarray:
         """Bilinear score at image pixels (N, 2); 0 outside the map."""
         n = self.scores.shape[0]

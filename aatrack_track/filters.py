@@ -28,6 +28,12 @@ class PF2DParams:
     """The score map is flat (target not found) when its peak is below this."""
     cluster_radius_frac: float = 0.6
     """Particles within this fraction of the target size of a cluster seed belong to it."""
+    likelihood_sigma_frac: float = 0.1
+    """Particles are weighted by the score map blurred by this fraction of the target size."""
+    likelihood_power: float = 8.0
+    """Weight = blurred score ** power (sharpens the choice between modes)."""
+    confidence_radius_frac: float = 0.25
+    """Confidence = highest raw score within this fraction of the target size of the estimate."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +56,9 @@ class PF3DParams:
     reappear_score: float = 0.45
     """Score needed near the expected position to accept the object as visible again."""
     cluster_radius_frac: float = 0.6
+    likelihood_sigma_frac: float = 0.1
+    likelihood_power: float = 8.0
+    confidence_radius_frac: float = 0.25
 
 
 def stratified_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -133,7 +142,7 @@ class PF2D:
         half = sm.scores.shape[0] / 2 * sm.cell_px
         self.X[idx, :2] = sm.centre + rng.uniform(-half, half, (k, 2))
         self.X[idx, 2:] = 0
-        like = np.clip(sm.at(self.X[:, :2]), 0, None) + 1e-6
+        like = np.clip(sm.smoothed(p.likelihood_sigma_frac * sz).at(self.X[:, :2]), 0, None) ** p.likelihood_power + 1e-9
         self.w = self.w * like
         self.w /= self.w.sum()
         if 1.0 / np.sum(self.w ** 2) < p.neff_frac * n:
@@ -144,7 +153,7 @@ class PF2D:
         best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - self.est))
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
         self.size = sm.box[2:]
-        conf = float(sm.at(self.est[None])[0])
+        conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
         self.m.update(img, self.est, self.size, conf)
         return np.r_[self.est - self.size / 2, self.size], conf, {"score": sm, "particles": self.X[:, :2],
                                                                   "occluded": False}
@@ -182,7 +191,8 @@ class PF3D:
             half = sm.scores.shape[0] / 2 * sm.cell_px
             G = self._search_ground(f, uv0[0], half, n)
             uv, _ = self.seq.project(f, G, self.hz)
-            w = np.clip(sm.at(uv), 0, None) + 1e-6
+            sz0 = float(np.sqrt(self.size.prod()))
+            w = np.clip(sm.smoothed(p.likelihood_sigma_frac * sz0).at(uv), 0, None) ** p.likelihood_power + 1e-9
             w /= w.sum()
             j = stratified_resample(w, rng)
             s0 = G[j].mean(0)
@@ -222,7 +232,7 @@ class PF3D:
         self.X[idx, :2] = self._search_ground(f, puv[0], half, k)
         self.X[idx, 2:] = np.average(self.X[:, 2:], axis=0, weights=self.w)
         uv, z = self.seq.project(f, self.X[:, :2], self.hz)
-        like = np.clip(sm.at(uv), 0, None) + 1e-6
+        like = np.clip(sm.smoothed(p.likelihood_sigma_frac * sz).at(uv), 0, None) ** p.likelihood_power + 1e-9
         self.w = self.w * like
         self.w /= self.w.sum()
         if 1.0 / np.sum(self.w ** 2) < p.neff_frac * n:
@@ -241,7 +251,7 @@ class PF3D:
         # the appearance model's own scale estimate refines the size slowly
         if not occluded:
             self.size_z = 0.9 * self.size_z + 0.1 * sm.box[2:] * z[0]
-        conf = float(sm.at(uv)[0])
+        conf = sm.local_max(uv[0], self.p.confidence_radius_frac * float(np.sqrt(size.prod())))
         if not occluded:
             self.m.update(self.seq.image(f), uv[0], size, conf)
         else:

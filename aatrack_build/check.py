@@ -1,0 +1,193 @@
+"""Stage ``check``: data-quality checks of a built sequence -> quality.json and a short summary.
+
+Every artifact is validated against schemas/ and for consistency; stage
+figures are held against thresholds; where truth/ exists the errors of the
+reconstruction, depth and tracks against it are added. A failed check writes
+quality.json and stops with its name and numbers (the stage stays unfinished).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aatrack_core import manifest as mf
+from aatrack_core import schema
+from aatrack_core.errors import AatrackError, StageError
+from aatrack_core.fsutil import atomic_write_text
+from aatrack_core.layout import Layout
+from aatrack_core.ui import info
+
+CODE = ("aatrack_build.quality",)
+
+
+@dataclass(frozen=True)
+class Config:
+    min_registered_fraction: float = 0.98
+    max_reproj_error_px: float = 1.5
+    min_plane_inlier_ratio: float = 0.1
+    max_plane_rms_m: float = 0.3
+    min_depth_coverage: float = 0.95
+    """Fraction of a depth map's cells that must be valid."""
+    min_tracks: int = 1
+    # against truth (generated sequences)
+    max_camera_error_sim3_pct_of_path: float = 0.5
+    max_camera_error_metric_pct_of_altitude: float = 2.0
+    max_scale_error_pct: float = 2.0
+    max_ground_normal_error_deg: float = 1.0
+    max_depth_ground_abs_rel_pct: float = 2.0
+    min_depth_structure_nearer_pct: float = 80.0
+    max_depth_ground_as_structure_pct: float = 3.0
+    min_idf1: float = 0.95
+    min_moving_precision: float = 0.95
+    min_moving_recall: float = 0.95
+    min_occlusion_f1: float = 0.90
+    enforce_truth: bool = True
+    """Fail on truth thresholds too (set false for exploratory profiles such as tiny)."""
+
+
+def outputs(layout: Layout) -> list[Path]:
+    return [layout.quality]
+
+
+class Checks:
+    def __init__(self):
+        self.items: list[dict] = []
+
+    def add(self, name: str, ok: bool, value, limit=None, detail: str = "", enforce: bool = True):
+        self.items.append({"check": name, "ok": bool(ok), "value": value, "limit": limit, "detail": detail,
+                           "enforced": enforce})
+
+    def failed(self):
+        return [c for c in self.items if not c["ok"] and c["enforced"]]
+
+
+def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
+    c = Checks()
+    arts = {}
+    for name, path in (("frames", layout.frames), ("detections", layout.detections), ("poses", layout.poses),
+                       ("poses", layout.poses_sfm), ("points", layout.points), ("tracks", layout.tracks),
+                       ("depth_index", layout.depth_index)):
+        try:
+            arts[path.name] = schema.read_parquet(path, name).to_pydict()
+            c.add(f"schema:{path.relative_to(layout.dir)}", True, "ok")
+        except AatrackError as e:
+            c.add(f"schema:{path.relative_to(layout.dir)}", False, str(e))
+    try:
+        plane = schema.read_json(layout.ground_plane, "ground_plane")
+        c.add("schema:ground_plane.json", True, "ok")
+    except AatrackError as e:
+        plane = None
+        c.add("schema:ground_plane.json", False, str(e))
+    fr, po, dt, tr, di = (arts.get(k) for k in ("frames.parquet", "poses.parquet", "detections.parquet",
+                                                  "tracks.parquet", "depth_index.parquet"))
+    if fr is not None:
+        n = len(fr["frame"])
+        if "frames" in m.expected:
+            c.add("frames match manifest", n == m.expected["frames"], n, m.expected["frames"])
+        W, H = fr["width"][0], fr["height"][0]
+    if fr is not None and po is not None:
+        c.add("a pose row per frame", po["frame"] == fr["frame"], len(po["frame"]), n)
+        reg = float(np.mean(po["registered"]))
+        c.add("registered fraction", reg >= cfg.min_registered_fraction, reg, cfg.min_registered_fraction)
+        err = np.nanmean(np.array(po["reproj_error"], float))
+        c.add("mean reprojection error px", err <= cfg.max_reproj_error_px, float(err), cfg.max_reproj_error_px)
+    if dt is not None and fr is not None:
+        x, y, w, h = (np.array(dt[k]) for k in ("x", "y", "w", "h"))
+        bad = int(((x + w > W + 1e-3) | (y + h > H + 1e-3)).sum())
+        c.add("detection boxes inside the image", bad == 0, bad, 0)
+    if plane is not None:
+        c.add("plane inlier ratio", plane["inlier_ratio"] >= cfg.min_plane_inlier_ratio, plane["inlier_ratio"],
+              cfg.min_plane_inlier_ratio)
+        c.add("plane inlier rms m", plane["inlier_rms_m"] <= cfg.max_plane_rms_m, plane["inlier_rms_m"], cfg.max_plane_rms_m)
+    if di is not None and po is not None:
+        c.add("depth for every registered frame", di["has_depth"] == po["registered"], int(sum(di["has_depth"])),
+              int(sum(po["registered"])))
+        cov, wrong = [], []
+        for f, ok, name, gw, gh in zip(di["frame"], di["has_depth"], di["file"], di["grid_width"], di["grid_height"]):
+            if not ok:
+                continue
+            try:
+                with np.load(layout.depth / name) as z:
+                    d = z["depth"]
+                    v = np.unpackbits(z["valid"])[: gw * gh]
+                if d.shape != (gh, gw):
+                    wrong.append(f"{name}: {d.shape} != {(gh, gw)}")
+                cov.append(v.mean())
+            except (OSError, ValueError, KeyError) as e:
+                wrong.append(f"{name}: {e}")
+        c.add("depth maps readable and of the indexed size", not wrong, len(wrong), 0, "; ".join(wrong[:3]))
+        mc = float(np.min(cov)) if cov else 0.0
+        c.add("depth coverage (worst frame)", mc >= cfg.min_depth_coverage, mc, cfg.min_depth_coverage)
+    if tr is not None and fr is not None:
+        keys = list(zip(tr["track_id"], tr["frame"]))
+        c.add("one row per (track, frame)", len(keys) == len(set(keys)), len(keys) - len(set(keys)), 0)
+        x, y, w, h = (np.array(tr[k]) for k in ("x", "y", "w", "h"))
+        bad = int(((x < 0) | (y < 0) | (x + w > W + 1e-3) | (y + h > H + 1e-3)).sum())
+        c.add("track boxes inside the image", bad == 0, bad, 0)
+        ntr = len(set(tr["track_id"]))
+        c.add("moving tracks", ntr >= cfg.min_tracks, ntr, cfg.min_tracks)
+    # stamps match files
+    for st in sorted(layout.stamps.glob("*.json")) if layout.stamps.exists() else []:
+        if st.name == "hashcache.json":
+            continue
+        from aatrack_core.fsutil import sha256_file
+
+        stamp = json.loads(st.read_text())
+        bad = []
+        for rel, digest in stamp.get("outputs", {}).items():
+            p = layout.dir / rel
+            if p.is_file() and sha256_file(p) != digest:
+                bad.append(rel)
+        c.add(f"stamp {st.stem} matches its files", not bad, len(bad), 0, ", ".join(bad))
+    truth = {}
+    if layout.truth.exists() and not c.failed():
+        from . import quality
+
+        e = quality.reconstruction(layout)
+        truth["reconstruction"] = e
+        t = cfg.enforce_truth
+        c.add("truth: registered fraction", e["registered_fraction"] >= 0.98, e["registered_fraction"], 0.98, enforce=t)
+        c.add("truth: camera error after Sim(3), % of path", e["camera_error_sim3_pct_of_path"] <= cfg.max_camera_error_sim3_pct_of_path,
+              e["camera_error_sim3_pct_of_path"], cfg.max_camera_error_sim3_pct_of_path, enforce=t)
+        c.add("truth: metric camera error, % of altitude", e["camera_error_metric_pct_of_altitude"] <= cfg.max_camera_error_metric_pct_of_altitude,
+              e["camera_error_metric_pct_of_altitude"], cfg.max_camera_error_metric_pct_of_altitude, enforce=t)
+        c.add("truth: scale error %", abs(e["scale_error_pct"]) <= cfg.max_scale_error_pct, e["scale_error_pct"],
+              cfg.max_scale_error_pct, enforce=t)
+        c.add("truth: ground normal error deg", e["ground_normal_error_deg"] <= cfg.max_ground_normal_error_deg,
+              e["ground_normal_error_deg"], cfg.max_ground_normal_error_deg, enforce=t)
+        d = quality.depth(layout, every=max(1, len(fr["frame"]) // 100))
+        truth["depth"] = d
+        c.add("truth: depth ground AbsRel %", d["ground_median_abs_rel_pct"] <= cfg.max_depth_ground_abs_rel_pct,
+              d["ground_median_abs_rel_pct"], cfg.max_depth_ground_abs_rel_pct, enforce=t)
+        c.add("truth: structure marked nearer %", d["structure_marked_nearer_pct"] >= cfg.min_depth_structure_nearer_pct,
+              d["structure_marked_nearer_pct"], cfg.min_depth_structure_nearer_pct, enforce=t)
+        c.add("truth: ground marked structure %", d["ground_marked_structure_pct"] <= cfg.max_depth_ground_as_structure_pct,
+              d["ground_marked_structure_pct"], cfg.max_depth_ground_as_structure_pct, enforce=t)
+        k = quality.tracks(layout)
+        truth["tracks"] = k
+        for key, lim, ge in (("idf1", cfg.min_idf1, True), ("moving_precision", cfg.min_moving_precision, True),
+                             ("moving_recall", cfg.min_moving_recall, True), ("occlusion_f1", cfg.min_occlusion_f1, True)):
+            c.add(f"truth: {key}", k[key] >= lim, k[key], lim, enforce=t)
+    report = {"sequence": m.name, "passed": not c.failed(), "checks": c.items, "truth": truth,
+              "paper_counts": {"seq0": [63, 45], "seq1": [27, 25]}}
+    atomic_write_text(layout.quality, json.dumps(report, indent=2, default=float))
+    summary = layout.dir / "quality.txt"
+    lines = [f"{m.name}: {'PASSED' if report['passed'] else 'FAILED'} ({len(c.items)} checks)"]
+    for it in c.items:
+        if it["check"].startswith("schema:") and it["ok"]:
+            continue
+        mark = "ok  " if it["ok"] else ("FAIL" if it["enforced"] else "warn")
+        v = it["value"]
+        v = f"{v:.4g}" if isinstance(v, float) else v
+        lines.append(f"  {mark} {it['check']}: {v}" + (f" (limit {it['limit']})" if it["limit"] is not None else ""))
+    atomic_write_text(summary, "\n".join(lines) + "\n")
+    info("\n".join(lines))
+    if c.failed():
+        f = c.failed()
+        raise StageError(f"{m.name}: {len(f)} check(s) failed: " + "; ".join(
+            f"{x['check']} = {x['value']} (limit {x['limit']})" for x in f[:4]) + f" — see {layout.quality}")
+    return layout.quality
