@@ -103,10 +103,12 @@ class DCF:
     """Multi-channel discriminative correlation filter on hand-crafted features, with scale search."""
 
     name = "dcf"
+    map_stride = 1  # feature cells per resampled patch pixel
 
     def __init__(self, params: DCFParams = DCFParams()):
         self.p = params
-        n = params.size
+        n = params.size // self.map_stride
+        self.n = n
         self.window = np.outer(np.hanning(n), np.hanning(n)).astype(np.float32)
         self.frames_seen = 0
 
@@ -127,7 +129,7 @@ class DCF:
         x, y, w, h = box
         self.size = np.array([w, h], float)
         self.centre = np.array([x + w / 2, y + h / 2])
-        n = self.p.size
+        n = self.n
         side = self.p.search_scale * np.sqrt(w * h)
         sig = self.p.sigma_factor * n / self.p.search_scale
         yy, xx = np.mgrid[0:n, 0:n] - n // 2
@@ -155,7 +157,7 @@ class DCF:
             if best is None or pk > best[0]:
                 best = (pk, s, side, sc)
         pk, s, side, sc = best
-        n = self.p.size
+        n = self.n
         i, j = np.unravel_index(np.argmax(s), s.shape)
         cell = side / n
         pos = centre + (np.array([j, i]) - n / 2) * cell
@@ -179,4 +181,40 @@ class DCF:
         self.B = (1 - eta) * self.B + eta * ((X * np.conj(X)).real.sum(0) + self.p.lam)
 
 
-APPEARANCE = {"dcf": (DCF, DCFParams())}
+@dataclass(frozen=True)
+class DeepDCFParams(DCFParams):
+    """The same online filter on EfficientNet-Lite0 features (ImageNet weights from the PyPI wheel)."""
+
+    size: int = 128
+    """Resampled search patch in pixels; the feature map is size / 4 cells (block 2, stride 4)."""
+    learning_rate: float = 0.015
+    lam: float = 1e-1
+
+
+class DeepDCF(DCF):
+    """DCF on deep features: block 2 (stride 4, 24 channels) and block 4 (stride 8, 40 channels, upsampled)."""
+
+    name = "deep"
+    map_stride = 4
+
+    def __init__(self, params: DeepDCFParams = DeepDCFParams()):
+        super().__init__(params)
+        import torch
+
+        from . import effnet
+
+        self.torch = torch
+        self.net = effnet.load()
+        self.to_tensor = effnet.to_tensor
+
+    def _feature_map(self, patch):
+        torch = self.torch
+        with torch.no_grad():
+            o = self.net.features(self.to_tensor(patch), 4)
+            a = o[2][0]
+            b = torch.nn.functional.interpolate(o[4], size=a.shape[-2:], mode="bilinear", align_corners=False)[0]
+            f = torch.cat([a / (a.std() + 1e-6), b / (b.std() + 1e-6)]).numpy()
+        return f - f.mean(axis=(1, 2), keepdims=True)
+
+
+APPEARANCE = {"dcf": (DCF, DCFParams()), "deep": (DeepDCF, DeepDCFParams())}

@@ -45,7 +45,8 @@ def vot_lt(objects: list[tuple], n_thresholds: int = 100) -> dict:
     """VOT long-term protocol: precision counts every reported frame (target absent included, IoU 0 there);
     thresholds are drawn from the pooled confidences of all objects; Pr/Re averaged over objects per τ."""
     pooled = np.concatenate([o[3] for o in objects])
-    taus = np.unique(np.quantile(pooled, np.linspace(0, 1, n_thresholds)))
+    u = np.unique(pooled)
+    taus = u[np.unique(np.linspace(0, len(u) - 1, min(n_thresholds, len(u))).round().astype(int))]
     P = np.zeros((len(objects), len(taus)))
     R = np.zeros_like(P)
     for i, (gt, present, pred, conf) in enumerate(objects):
