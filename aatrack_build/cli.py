@@ -133,7 +133,7 @@ def track(
         raise ConfigError(f"no built sequence under {r}: run `aatrack build seq0 seq1` first")
     table = run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps), out_dir=r / "results")
     out.print((r / "results" / "results.md").read_text())
-    out.print(f"wrote {r / 'results'}/results.md, results.csv, results.json, f_curves.png")
+    out.print(f"wrote {r / 'results'}/results.md, results.csv, results.json, f_curves.png, f_final.png")
 
 
 @app.command("manifests", epilog="Example: aatrack manifests")

@@ -43,6 +43,11 @@ class Config:
     """Fail when fewer points than this fraction support the ground plane."""
     max_gps_residual_m: float = 15.0
     """Fail when camera centres and GPS disagree by more than this (RMS) after the fit."""
+    transient_s: float = 6.0
+    """Points above the ground seen over less than this many seconds are dropped as transient (vehicles that
+    stopped for a while get triangulated; trees and buildings stay in view much longer). Capped at half the
+    sequence's duration."""
+    transient_min_height_m: float = 0.5
     seed: int = 0
 
 
@@ -160,12 +165,15 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     sim3[:3, :3] = s * R
     sim3[:3, 3] = t
     xyz_g = s * xyz @ R.T + t
-    counts = {k: int((status == k).sum()) for k in ("kept", "near_camera", "statistical", "below_ground")}
+    min_span = min(cfg.transient_s * m.sample_rate_hz, 0.5 * len(frames["frame"]))
+    transient = (status == "kept") & (s * height_sfm > cfg.transient_min_height_m) & (pts["frame_span"] < min_span)
+    status[transient] = "transient"
+    counts = {k: int((status == k).sum()) for k in ("kept", "near_camera", "statistical", "below_ground", "transient")}
 
     schema.write_parquet({
         "point_id": pts["point_id"], "xyz_sfm": xyz, "xyz": xyz_g, "height_m": s * height_sfm,
         "rgb": pts["rgb"].astype(np.int16), "error": pts["error"], "track_length": pts["track_length"],
-        "status": list(status), "ground_inlier": inlier,
+        "status": list(status), "ground_inlier": inlier, "frame_span": pts["frame_span"],
     }, "points", layout.points)
     _write_ply(xyz_g[status == "kept"], pts["rgb"][status == "kept"], layout.points_ply)
 
@@ -189,7 +197,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "gps_residual_rms_m": gps_res, "altitude_residual_rms_m": alt_res, "counts": counts,
     }, "ground_plane", layout.ground_plane)
     info(f"  points kept {counts['kept']}, near camera {counts['near_camera']}, statistical {counts['statistical']}, "
-         f"below ground {counts['below_ground']}; plane inliers {100 * ratio:.1f} %; scale {s:.4f} m/unit "
+         f"below ground {counts['below_ground']}, transient {counts['transient']}; plane inliers {100 * ratio:.1f} %; scale {s:.4f} m/unit "
          f"(GPS {scale_gps:.4f}); GPS residual {gps_res:.2f} m")
     return layout.ground_plane
 

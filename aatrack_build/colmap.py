@@ -92,6 +92,8 @@ class MapOptions:
     seed: int = 0
     global_ba_ratio: float = 1.1
     global_ba_iterations: int = 50
+    global_ba_refinements: int = 5
+    ignore_redundant_points: bool = False
     defaults: bool = False
 
 
@@ -106,6 +108,8 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
         o.ba_global_frames_ratio = opt.global_ba_ratio
         o.ba_global_points_ratio = opt.global_ba_ratio
         o.ba_global_max_num_iterations = opt.global_ba_iterations
+        o.ba_global_max_refinements = opt.global_ba_refinements
+        o.mapper.ba_global_ignore_redundant_points3D = opt.ignore_redundant_points
         o.extract_colors = True
     else:
         o.num_threads = opt.threads
@@ -161,7 +165,14 @@ def points(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
         "rgb": np.array([p.color for p in P], np.uint8).reshape(-1, 3),
         "error": np.array([p.error for p in P], float),
         "track_length": np.array([p.track.length() for p in P], np.int32),
+        # image ids follow frame order (images are imported in frame order), so this is a span in frames
+        "frame_span": np.array([_span(p) for p in P], np.int32),
     }
+
+
+def _span(p) -> int:
+    ids = [el.image_id for el in p.track.elements]
+    return max(ids) - min(ids)
 
 
 def version() -> str:

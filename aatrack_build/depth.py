@@ -41,8 +41,12 @@ class Config:
     """DBSCAN neighbour distance: structure points closer than this belong to one object."""
     cluster_min_points: int = 5
     """DBSCAN core size; smaller groups of structure points are noise."""
-    grow_m: float = 0.0
-    """Push hull vertices outwards by this much (points lie on the surface, the hull inside it)."""
+    max_piece_m: float = 10.0
+    """Clusters wider than this are split (recursively, at the median of their widest axis) into convex pieces,
+    so neighbouring canopies and non-convex buildings are not bridged by one hull."""
+    grow_m: float = -0.2
+    """Push hull vertices outwards by this much; negative shrinks (the outermost points of a canopy are the
+    noisiest: on seq1, -0.2 m gave 81 % structure recall at 2.9 % false structure, 0 gave 85 % at 4.3 %)."""
     structure_label_m: float = 0.5
     """A ray's first hit counts as structure when it is this far nearer than the ground."""
     max_ground_range_m: float = 400.0
@@ -69,9 +73,21 @@ def structure_mesh(xyz: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(S))
     lab = np.asarray(pc.cluster_dbscan(eps=cfg.cluster_eps_m, min_points=cfg.cluster_min_points))
+    pieces = []
+    todo = [S[lab == k] for k in range(lab.max() + 1)]
+    while todo:
+        P = todo.pop()
+        ext = P[:, :2].max(0) - P[:, :2].min(0)
+        ax = int(np.argmax(ext))
+        if ext[ax] > cfg.max_piece_m and len(P) >= 2 * cfg.cluster_min_points:
+            cut = np.median(P[:, ax])
+            todo += [P[P[:, ax] <= cut], P[P[:, ax] > cut]]
+        else:
+            pieces.append(P)
     V, F, off, n = [], [], 0, 0
-    for k in range(lab.max() + 1):
-        P = S[lab == k]
+    for P in pieces:
+        if len(P) < 4:
+            continue
         try:
             h = ConvexHull(P)
         except QhullError:  # flat or degenerate cluster

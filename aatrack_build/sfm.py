@@ -36,7 +36,7 @@ class Config:
     """COLMAP camera model shared by all frames."""
     refine_focal: bool = False
     """Let bundle adjustment move the focal length (weakly constrained on flat, oblique scenes)."""
-    max_features: int = 2048
+    max_features: int = 1600
     """SIFT features per image."""
     first_octave: int = 0
     """SIFT's first octave; COLMAP's default -1 doubles the image first (about 3x slower, for small images)."""
@@ -45,9 +45,13 @@ class Config:
     quadratic_overlap: bool = True
     """Also match frames 2^k apart (helps close small loops and bridge weak frames)."""
     threads: int = 2
-    global_ba_ratio: float = 1.4
+    global_ba_ratio: float = 1.5
     """Run global bundle adjustment when the model grew by this factor (COLMAP default 1.1)."""
     global_ba_iterations: int = 30
+    global_ba_refinements: int = 2
+    """Retriangulate-and-adjust rounds of each global bundle adjustment (COLMAP default 5)."""
+    ignore_redundant_points: bool = True
+    """Leave redundant 3D points out of global bundle adjustment (much faster on long sequences)."""
     seed: int = 0
     min_registered_fraction: float = 0.9
     """Fail the stage when fewer frames than this fraction are registered."""
@@ -123,7 +127,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         next(bar, None)
         models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
             threads=cfg.threads, refine_focal=cfg.refine_focal, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
-            global_ba_iterations=cfg.global_ba_iterations), on_image=lambda: next(bar, None))
+            global_ba_iterations=cfg.global_ba_iterations, global_ba_refinements=cfg.global_ba_refinements,
+            ignore_redundant_points=cfg.ignore_redundant_points), on_image=lambda: next(bar, None))
         for _ in bar:
             pass
         timing["map_s"] = time.time() - t0

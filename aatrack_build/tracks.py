@@ -41,21 +41,31 @@ class Config:
     """A track that stays unmatched longer than this (8 s at 5 fps) ends."""
     velocity_smoothing: float = 0.5
     """Weight of the newest velocity measurement (exponential smoothing)."""
+    stitch_max_frames: int = 30
+    """Tracklets are stitched across hidden stretches up to this long (6 s at 5 fps) ..."""
+    stitch_speed_slack_ms: float = 1.5
+    """... when the speed needed to bridge the gap is within this of the tracklets' own speeds ..."""
+    stitch_max_colour: float = 12.0
+    """... and their mean colours (CIELAB) differ by less than this."""
     min_detections: int = 5
     """Tracks with fewer detections are dropped."""
     moving_min_extent_m: float = 3.0
     """Moving-object rule: a track is moving when its ground positions span at least this many metres ..."""
     moving_min_speed_ms: float = 1.0
     """... and its median speed over moving stretches exceeds this (parked cars are distractors)."""
-    depth_margin_m: float = 2.5
-    """Depth evidence: a sample of the expected box is occluded when the depth map is this much nearer than the object."""
-    depth_min_fraction: float = 0.12
-    """Occluded when at least this fraction of the expected box's samples are occluded."""
-    cut_ratio: float = 0.75
+    depth_margin_m: float = 1.0
+    """Depth evidence: a point of the object's cuboid is occluded when the depth map is this much nearer."""
+    depth_min_fraction: float = 0.1
+    """Occluded when at least this fraction of the cuboid's points (inside the image) are occluded."""
+    cut_ratio: float = 0.6
     """Occluded when a detection box's area, relative to the expected box's, falls below this fraction of the
     track's usual ratio (its 75th percentile): the box was cut short by an occluder."""
     min_gap_for_occlusion: int = 2
     """Gaps at least this long are occlusions; a shorter gap with no other evidence is a missed detection."""
+    use_cut: bool = True
+    """Use the cut-box evidence."""
+    use_overlap: bool = False
+    """Use overlapping nearer boxes as evidence (off: the truth's rule does not count vehicle-on-vehicle occlusion)."""
 
 
 def outputs(layout: Layout) -> list[Path]:
@@ -129,6 +139,72 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config) -> list[list[int]
     return [t["ids"] for t in tracks]
 
 
+def box_colours(frames: dict, det: dict, image_dir: Path) -> np.ndarray:
+    """Mean CIELAB colour of the central half of every box (one decode per frame)."""
+    import cv2
+
+    out = np.zeros((len(det["frame"]), 3))
+    by_frame: dict[int, list[int]] = {}
+    for i, f in enumerate(det["frame"]):
+        by_frame.setdefault(f, []).append(i)
+    for f, ids in progress(sorted(by_frame.items()), "box colours"):
+        im = cv2.imread(str(image_dir / frames["image_name"][f]))
+        lab = cv2.cvtColor(im, cv2.COLOR_BGR2Lab).astype(np.float32)
+        lab[..., 0] *= 100 / 255
+        lab[..., 1:] -= 128
+        for i in ids:
+            x, y, w, h = det["x"][i], det["y"][i], det["w"][i], det["h"][i]
+            x0, y0 = int(x + w / 4), int(y + h / 4)
+            x1, y1 = max(int(x + 3 * w / 4), x0 + 1), max(int(y + 3 * h / 4), y0 + 1)
+            out[i] = lab[y0:y1, x0:x1].reshape(-1, 3).mean(0)
+    return out
+
+
+def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarray, cfg: Config, fps: float) -> list[list[int]]:
+    """Join tracklets whose end and start are plausibly one object hidden in between (greedy by cost)."""
+    fr = np.array(det["frame"])
+    info_ = []
+    for g in groups:
+        f = fr[g]
+        P = xy[g]
+        k = min(4, len(g) - 1)
+        v_end = np.linalg.norm(P[-1] - P[-1 - k]) / max(f[-1] - f[-1 - k], 1) * fps if k else 0.0
+        v_start = np.linalg.norm(P[k] - P[0]) / max(f[k] - f[0], 1) * fps if k else 0.0
+        info_.append({"f0": f[0], "f1": f[-1], "p0": P[0], "p1": P[-1], "v0": v_start, "v1": v_end,
+                      "c": colour[g].mean(0), "cls": np.bincount(np.array(det["class_id"])[g]).argmax()})
+    cand = []
+    for a, A in enumerate(info_):
+        for b, B in enumerate(info_):
+            dt = B["f0"] - A["f1"]
+            if a == b or dt <= 1 or dt > cfg.stitch_max_frames or A["cls"] != B["cls"]:
+                continue
+            need = np.linalg.norm(B["p0"] - A["p1"]) / dt * fps
+            dv = abs(need - 0.5 * (A["v1"] + B["v0"]))
+            dc = float(np.linalg.norm(A["c"] - B["c"]))
+            if dv <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour:
+                cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + dt / cfg.stitch_max_frames, a, b))
+    nxt, prv = {}, {}
+    for _, a, b in sorted(cand):
+        if a not in nxt and b not in prv:
+            # no cycles
+            x = a
+            while x in prv:
+                x = prv[x]
+            if x == b:
+                continue
+            nxt[a], prv[b] = b, a
+    out = []
+    for a in range(len(groups)):
+        if a in prv:
+            continue
+        chain, x = list(groups[a]), a
+        while x in nxt:
+            x = nxt[x]
+            chain += groups[x]
+        out.append(chain)
+    return out
+
+
 def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     frames = schema.read_parquet(layout.frames, "frames").to_pydict()
     det = schema.read_parquet(layout.detections, "detections").to_pydict()
@@ -139,6 +215,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     W, H = frames["width"][0], frames["height"][0]
     groups = link(n, cams, det, cfg)
     xy = det["_xy"]
+    _, image_dir = mf.input_paths(m, layout)
+    colour = box_colours(frames, det, image_dir)
+    n_before = len(groups)
+    groups = stitch([g for g in groups if len(g) >= 2], det, xy, colour, cfg, m.sample_rate_hz)
     boxes = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
     cls = np.array(det["class_id"])
     rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
@@ -198,14 +278,15 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 i = det_at[f]
                 b = boxes[i]
                 src, did = "detected", int(i)
-                if ratio[f] < cfg.cut_ratio * usual:
+                at_border = b[0] <= 2 or b[1] <= 2 or b[0] + b[2] >= W - 2 or b[1] + b[3] >= H - 2
+                if cfg.use_cut and not at_border and ratio[f] < cfg.cut_ratio * usual:
                     ev.append("cut")
             else:
                 src, did = "interpolated", -1
                 b = _interp_box(f, fr, boxes[ids], exp_box, cams, path, yaw, dims, allf, W, H)
                 if gap_len[k] >= cfg.min_gap_for_occlusion:
                     ev.append("gap")
-            if _depth_occluded(depth, f, exp_box, zc, cfg, W, H):
+            if _depth_occluded(depth, cams, f, path[k], yaw[k], dims, cfg, W, H):
                 ev.append("depth")
             if b[2] <= 0.5 or b[3] <= 0.5:
                 continue
@@ -219,7 +300,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             rows["ground_xy"].append(path[k])
             rows["class_id"].append(c)
             per_frame_rows.setdefault(f, []).append(len(rows["frame"]) - 1)
-    _overlap_evidence(rows, per_frame_rows, cams)
+    if cfg.use_overlap:
+        _overlap_evidence(rows, per_frame_rows, cams)
     rows["ground_xy"] = np.array(rows["ground_xy"], float).reshape(-1, 2)
     for k in ("x", "y"):
         rows[k] = np.clip(np.array(rows[k], float), 0, None)
@@ -227,7 +309,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     rows["h"] = np.minimum(np.array(rows["h"]), H - rows["y"])
     schema.write_parquet(rows, "tracks", layout.tracks)
     occ_tracks = len({t for t, o in zip(rows["track_id"], rows["occluded"]) if o})
-    report = {"moving_tracks": kept, "occluded_tracks": occ_tracks, "stationary_tracks": stationary,
+    report = {"tracklets": n_before, "after_stitching": len(groups), "moving_tracks": kept, "occluded_tracks": occ_tracks, "stationary_tracks": stationary,
               "rows": len(rows["frame"]), "occluded_rows": int(sum(rows["occluded"])),
               "interpolated_rows": int(sum(s == "interpolated" for s in rows["source"]))}
     atomic_write_text(layout.tracks_report, json.dumps(report, indent=2))
@@ -276,18 +358,29 @@ def _interp_box(f, fr, bx, exp_box, cams, path, yaw, dims, allf, W, H):
     return _clip(np.array([cx - w / 2, cy - h / 2, w, h]), W, H)
 
 
-def _depth_occluded(depth: DepthMaps, f, box, zc, cfg: Config, W, H) -> bool:
-    b = _clip(box, W, H)
-    if b[2] < 1 or b[3] < 1:
+def _depth_occluded(depth: DepthMaps, cams: "Cameras", f, xy, yaw, dims, cfg: Config, W, H) -> bool:
+    """z-test of points on the object's cuboid (roof grid and the sides at mid-height) against the depth map:
+    occluded when at least depth_min_fraction of the points inside the image lie behind scene structure."""
+    L, Wd, Hh = dims
+    a = np.linspace(-0.4, 0.4, 5) * L
+    b = np.linspace(-0.35, 0.35, 3) * Wd
+    A, B = np.meshgrid(a, b)
+    pts = [np.column_stack([A.ravel(), B.ravel(), np.full(A.size, Hh)])]
+    for side in (-0.5, 0.5):
+        pts.append(np.column_stack([a, np.full(5, side * Wd), np.full(5, Hh / 2)]))
+        pts.append(np.column_stack([np.full(3, side * L), b, np.full(3, Hh / 2)]))
+    P = np.vstack(pts)
+    c, s = np.cos(yaw), np.sin(yaw)
+    X = np.column_stack([xy[0] + c * P[:, 0] - s * P[:, 1], xy[1] + s * P[:, 0] + c * P[:, 1], P[:, 2]])
+    uv, z = project(cams.K[f], cams.R[f], cams.t[f], X)
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < W) & (uv[:, 1] < H)
+    if inside.sum() < 4:
         return False
-    u = b[0] + (np.arange(7) + 0.5) / 7 * b[2]
-    v = b[1] + (np.arange(7) + 0.5) / 7 * b[3]
-    uv = np.stack(np.meshgrid(u, v), -1).reshape(-1, 2)
     try:
-        d = depth.at(f, uv)
+        d = depth.at(f, uv[inside])
     except KeyError:
         return False
-    occ = np.isfinite(d) & (d < zc - cfg.depth_margin_m)
+    occ = np.isfinite(d) & (d < z[inside] - cfg.depth_margin_m)
     return bool(occ.mean() >= cfg.depth_min_fraction)
 
 

@@ -20,14 +20,15 @@ import numpy as np
 class DCFParams:
     """Hand-crafted-feature DCF preset (every parameter documented where it is declared)."""
 
-    search_scale: float = 4.0
+    search_scale: float = 3.0
     """Search area side = search_scale x sqrt(w h) of the target."""
-    size: int = 64
-    """The search area is resampled to size x size cells."""
+    size: int = 160
+    """The search area is resampled to size x size pixels; features are pooled in 4 x 4 cells."""
     lam: float = 1e-2
     """Ridge regularisation of the filter."""
-    learning_rate: float = 0.02
-    """Weight of a new frame in the running filter (0.01 in pytracking's defaults)."""
+    learning_rate: float = 0.1
+    """Weight of a new frame in the running filter (pytracking uses 0.01 at 30 fps; at 5 fps targets turn and
+    the camera moves far more between frames)."""
     update_every: int = 1
     """Learn every n-th valid frame."""
     update_threshold: float = 0.35
@@ -87,23 +88,43 @@ class ScoreMap:
         return np.where(ok, v, 0.0)
 
 
-def features(patch: np.ndarray) -> np.ndarray:
-    """(C, n, n) float32: grey level, gradients, colour opponents; zero-mean per channel."""
+def features(patch: np.ndarray, cell: int = 4, bins: int = 9) -> np.ndarray:
+    """(C, n/cell, n/cell) float32: HOG-like histograms of unsigned gradient orientation (bins channels,
+    magnitude-weighted, pooled over cell x cell pixels), grey level and CIELAB colour; zero-mean per channel."""
     p = patch.astype(np.float32) / 255.0
     grey = cv2.cvtColor(p, cv2.COLOR_BGR2GRAY)
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     mag = np.sqrt(gx * gx + gy * gy)
-    lab = cv2.cvtColor(p, cv2.COLOR_BGR2Lab)
-    f = np.stack([grey, gx, gy, mag, lab[..., 1] / 50.0, lab[..., 2] / 50.0])
+    ang = (np.arctan2(gy, gx) % np.pi) / np.pi * bins
+    lo = np.floor(ang).astype(int) % bins
+    frac = ang - np.floor(ang)
+    n = patch.shape[0] // cell
+    hog = np.zeros((bins, patch.shape[0], patch.shape[1]), np.float32)
+    for b in range(bins):
+        hog[b] = mag * ((lo == b) * (1 - frac) + (((lo + 1) % bins) == b) * frac)
+    pooled = [cv2.resize(h, (n, n), interpolation=cv2.INTER_AREA) for h in hog]
+    norm = np.sqrt(np.sum(np.square(pooled), axis=0)) + 0.05
+    lab = cv2.resize(cv2.cvtColor(p, cv2.COLOR_BGR2Lab), (n, n), interpolation=cv2.INTER_AREA)
+    f = np.stack([h / norm for h in pooled] + [cv2.resize(grey, (n, n), interpolation=cv2.INTER_AREA) * 2,
+                                               lab[..., 1] / 30.0, lab[..., 2] / 30.0])
     return f - f.mean(axis=(1, 2), keepdims=True)
+
+
+def _subcell(row: np.ndarray, k: int) -> float:
+    """Sub-cell offset of a peak from a parabola through it and its neighbours."""
+    if k <= 0 or k >= len(row) - 1:
+        return 0.0
+    a, b, c = row[k - 1], row[k], row[k + 1]
+    d = a - 2 * b + c
+    return float(np.clip(0.5 * (a - c) / d, -0.5, 0.5)) if d < 0 else 0.0
 
 
 class DCF:
     """Multi-channel discriminative correlation filter on hand-crafted features, with scale search."""
 
     name = "dcf"
-    map_stride = 1  # feature cells per resampled patch pixel
+    map_stride = 4  # resampled patch pixels per feature cell
 
     def __init__(self, params: DCFParams = DCFParams()):
         self.p = params
@@ -160,7 +181,7 @@ class DCF:
         n = self.n
         i, j = np.unravel_index(np.argmax(s), s.shape)
         cell = side / n
-        pos = centre + (np.array([j, i]) - n / 2) * cell
+        pos = centre + (np.array([j + _subcell(s[i, :], j), i + _subcell(s[:, j], i)]) - n / 2) * cell
         new_size = size * (1 - self.p.scale_smoothing + self.p.scale_smoothing * sc)
         box = np.r_[pos - new_size / 2, new_size]
         return ScoreMap(s, centre.copy(), cell, box, float(np.clip(pk, 0, 1.5)))

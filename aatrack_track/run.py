@@ -112,10 +112,13 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
                 fm = [r[5] for r in results if r[0] == name and r[2] == v and r[3] == a]
                 objs = [(r[6], r[7], r[8], r[9]) for r in results if r[0] == name and r[2] == v and r[3] == a]
                 vot = vot_lt(objs) if objs else {}
+                grid = np.linspace(0, 1.2, 61)
+                fcurve = np.mean([curves(*o, grid)[2] for o in objs], axis=0).tolist() if objs else []
                 summary.setdefault(name, {}).setdefault(v, {})[a] = {
                     "f_final": float(np.mean(fm)) if fm else float("nan"), "std": float(np.std(fm)) if fm else float("nan"),
                     "objects": len({r[1] for r in results if r[0] == name}), "runs": cfg.runs,
                     "vot_lt_F": vot.get("F", float("nan")),
+                    "F_tau": {"tau": grid.tolist(), "F": fcurve},
                 }
     table = {"config": asdict(cfg), "sequences": names, "results": summary,
              "per_object": [{"sequence": r[0], "object": int(r[1]), "variant": r[2], "appearance": r[3],
@@ -148,7 +151,36 @@ def write_tables(table: dict, out: Path) -> None:
                 for a in apps:
                     r = res[n][v][a]
                     w.writerow([n, v, a, f"{r['f_final']:.4f}", f"{r['std']:.4f}", r["objects"], r["runs"], f"{r['vot_lt_F']:.4f}"])
-    _plot(table, out / "f_curves.png")
+    _plot(table, out / "f_final.png")
+    _plot_curves(table, out / "f_curves.png")
+
+
+def _plot_curves(table: dict, path: Path) -> None:
+    """Mean F(τ) over objects and runs, one panel per sequence and appearance model, one curve per variant."""
+    import cv2
+
+    res, names, apps = table["results"], table["sequences"], table["config"]["appearance"]
+    cols = {"original": (90, 90, 200), "2d": (80, 170, 80), "3d": (200, 120, 40)}
+    pw, ph = 360, 260
+    panels = []
+    for n in names:
+        for a in apps:
+            img = np.full((ph, pw, 3), 255, np.uint8)
+            cv2.rectangle(img, (40, 20), (pw - 10, ph - 30), (0, 0, 0), 1)
+            for k, v in enumerate(table["config"]["variants"]):
+                c = res[n][v][a]["F_tau"]
+                if not c["F"]:
+                    continue
+                t, F = np.array(c["tau"]), np.array(c["F"])
+                x = 40 + (t / t.max()) * (pw - 50)
+                y = (ph - 30) - F * (ph - 50)
+                cv2.polylines(img, [np.column_stack([x, y]).astype(np.int32)], False, cols.get(v, (0, 0, 0)), 2, cv2.LINE_AA)
+                cv2.putText(img, v, (pw - 90, 40 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, cols.get(v, (0, 0, 0)), 1)
+            cv2.putText(img, f"{n} {a}: F(tau)", (45, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+            cv2.putText(img, "tau 0 .. 1.2", (45, ph - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+            panels.append(img)
+    if panels:
+        cv2.imwrite(str(path), np.hstack(panels))
 
 
 def _plot(table: dict, path: Path) -> None:

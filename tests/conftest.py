@@ -50,5 +50,5 @@ def tiny_build(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("build")
     p = Pipeline(mf.load("tiny"), root)
-    p.run(until="depth")
+    p.run(until="check")
     return p

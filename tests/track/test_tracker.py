@@ -1,0 +1,53 @@
+"""Tracker variants and the results table on the tiny built sequence (artifacts only)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from aatrack_track.appearance import DCF, DCFParams
+from aatrack_track.filters import stratified_resample
+from aatrack_track.run import RunConfig, run_all, track_object
+from aatrack_track.sequence import Sequence
+
+
+def test_dcf_follows_a_shifted_patch():
+    rng = np.random.default_rng(0)
+    img = (rng.random((200, 300, 3)) * 255).astype(np.uint8)
+    img = np.ascontiguousarray(np.repeat(np.repeat(img[::4, ::4], 4, 0), 4, 1)[:200, :300])
+    m = DCF(DCFParams())
+    m.init(img, (100, 80, 30, 20))
+    shifted = np.roll(img, (6, -9), axis=(0, 1))
+    sm = m.score(shifted)
+    c = sm.box[:2] + sm.box[2:] / 2
+    assert np.allclose(c, [115 - 9, 90 + 6], atol=1.5) and sm.confidence > 0.5
+    # the score map's cell -> pixel mapping points at the same place as the box
+    i, j = np.unravel_index(np.argmax(sm.scores), sm.scores.shape)
+    assert np.allclose(sm.to_pixels(np.array([i, j]))[0], c, atol=sm.cell_px / 2 + 1e-6)
+
+
+def test_stratified_resampling_keeps_proportions():
+    w = np.array([0.5, 0.25, 0.25, 0.0])
+    idx = stratified_resample(w, np.random.default_rng(0))
+    assert np.bincount(idx, minlength=4).tolist() == [2, 1, 1, 0]
+
+
+@pytest.mark.parametrize("variant", ["original", "2d", "3d"])
+def test_variants_run_on_built_artifacts(tiny_build, variant):
+    seq = Sequence(tiny_build.manifest, tiny_build.layout.root)
+    tid = seq.objects()[0]
+    r = track_object(seq, tid, variant, "dcf", 0)
+    obj = seq.object(tid)
+    assert len(r["pred"]) == len(obj["frames"]) - 1 and np.isfinite(r["pred"]).all()
+    assert (r["conf"] >= 0).all()
+
+
+def test_results_table_written(tiny_build, tmp_path):
+    table = run_all(["tiny"], tiny_build.layout.root, RunConfig(runs=1, workers=1, variants=("original", "3d")),
+                    out_dir=tmp_path)
+    assert {"original", "3d"} <= set(table["results"]["tiny"])
+    for f in ("results.md", "results.csv", "results.json", "f_curves.png", "f_final.png"):
+        assert (tmp_path / f).exists()
+    j = json.loads((tmp_path / "results.json").read_text())
+    r = j["results"]["tiny"]["3d"]["dcf"]
+    assert 0 <= r["f_final"] <= 1 and r["objects"] >= 1
