@@ -15,17 +15,25 @@ $(STAMP): requirements.txt pyproject.toml
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-## Generate the default sequences and run every build stage on them.
+## Generate the default sequences, run every build stage on them, then the data-quality checks
+## (a failed check is reported in build/<seq>/quality.txt; `aatrack check` itself exits 1 on it).
 dataset: venv
-	$(VENV)/bin/aatrack build seq0 seq1
+	$(VENV)/bin/aatrack build seq0 seq1 --until tracks
+	$(VENV)/bin/aatrack check seq0 seq1 || echo "make dataset: some quality checks failed, see build/seq0/quality.txt and build/seq1/quality.txt"
 
 ## The test suite (what CI runs).
 test: venv
 	$(PY) -m pytest -q tests
 
 ## Benchmarks: writes bench/out/results.json and bench/out/results.md.
-bench: venv
+## The OpenCV peers (CSRT, KCF) need opencv-contrib, whose cv2 clashes with the headless build: own venv.
+bench: venv .venv-peers/.installed
 	$(PY) -m bench.run
 
+.venv-peers/.installed: requirements-peers.txt
+	test -x .venv-peers/bin/python || $(PYTHON) -m venv .venv-peers
+	.venv-peers/bin/python -m pip install --quiet -r requirements-peers.txt
+	touch $@
+
 clean:
-	rm -rf build bench/out
+	rm -rf build bench/out .venv-peers

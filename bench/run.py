@@ -202,6 +202,55 @@ def depth_bake() -> dict:
     return out
 
 
+@bench
+def tracker_speed() -> dict:
+    """Tracker steps per second per variant and appearance model on seq1 (frames decoded beforehand, so decode
+    excluded; 'decode included' adds the measured JPEG decode time per frame), one process."""
+    import cv2
+    import numpy as np
+
+    from aatrack_core import manifest as mf
+    from aatrack_track.run import track_object
+    from aatrack_track.sequence import Sequence
+
+    seq = Sequence(mf.load("seq1"), Path(__file__).resolve().parent.parent / "build")
+    objs = seq.objects()[:6]
+    frames = sorted({int(f) for o in objs for f in seq.object(o)["frames"]})
+    t0 = time.perf_counter()
+    for f in frames:
+        cv2.imread(str(seq.image_dir / seq.frames["image_name"][f]))
+    decode = (time.perf_counter() - t0) / len(frames)
+    for f in frames:
+        seq.image(f)
+    out = {"decode_ms_per_frame": round(1000 * decode, 2)}
+    for app in ("dcf", "deep"):
+        for v in ("original", "2d", "3d"):
+            n, t = 0, 0.0
+            for o in objs:
+                t0 = time.perf_counter()
+                r = track_object(seq, o, v, app, 0)
+                t += time.perf_counter() - t0
+                n += len(r["frames"])
+            out[f"{app}_{v}_steps_per_s"] = round(n / t, 1)
+            out[f"{app}_{v}_steps_per_s_decode_included"] = round(n / (t + n * decode), 1)
+    return out
+
+
+@bench
+def peers() -> dict:
+    """OpenCV CSRT and KCF (opencv-contrib, in .venv-peers) on the same objects and protocol as `aatrack track`."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    py = root / ".venv-peers" / "bin" / "python"
+    if not py.exists():
+        return {"skipped": "no .venv-peers (make bench creates it)"}
+    r = subprocess.run([str(py), str(root / "bench" / "peers.py"), "seq0", "seq1"], capture_output=True, text=True)
+    if r.returncode:
+        return {"error": r.stderr.strip().splitlines()[-1] if r.stderr else "failed"}
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 def main(argv: list[str]) -> None:
     names = argv or list(BENCHES)
     OUT.mkdir(parents=True, exist_ok=True)

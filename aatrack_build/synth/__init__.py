@@ -53,7 +53,7 @@ class Config:
     """Fraction of vehicles that stop at the yield line even when the ring is free."""
     parked: int = 10
     """Parked look-alike cars (distractors)."""
-    orbit_radius_m: float = 16.0
+    orbit_radius_m: float = 24.0
     """Mean horizontal distance of the drone from the roundabout centre."""
     orbit_start_deg: float = 30.0
     orbit_arc_deg: float = 100.0

@@ -1,0 +1,62 @@
+"""OpenCV's CSRT and KCF as `original`-style peers, on the same objects and protocol as `aatrack track`.
+
+Runs in its own environment (.venv-peers, made by `make bench`): opencv-contrib's `cv2` and
+opencv-python-headless's `cv2` cannot live in one environment, and the project keeps the headless
+build (it needs no contrib module). Usage: .venv-peers/bin/python bench/peers.py SEQ [SEQ ...]
+prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+from aatrack_track.evaluate import f_max  # noqa: E402  (numpy only)
+
+
+def main(seqs: list[str]) -> dict:
+    out = {}
+    for name in seqs:
+        d = ROOT / "build" / name
+        tr = pq.read_table(d / "tracks.parquet").to_pydict()
+        frames = pq.read_table(d / "frames.parquet").to_pydict()["image_name"]
+        images = d / "source" / "images"
+        cache: dict[int, np.ndarray] = {}
+        for peer, make in (("csrt", cv2.TrackerCSRT_create), ("kcf", cv2.TrackerKCF_create)):
+            fms, steps, secs = [], 0, 0.0
+            for tid in sorted(set(tr["track_id"])):
+                idx = [i for i, t in enumerate(tr["track_id"]) if t == tid]
+                if len(idx) < 10:
+                    continue
+                fr = [tr["frame"][i] for i in idx]
+                boxes = np.array([[tr[k][i] for k in ("x", "y", "w", "h")] for i in idx], float)
+                present = ~np.array([tr["occluded"][i] for i in idx])
+                for f in fr:
+                    if f not in cache:
+                        cache[f] = cv2.imread(str(images / frames[f]))
+                t = make()
+                t.init(cache[fr[0]], tuple(int(v) for v in boxes[0]))
+                pred, conf = [], []
+                for f in fr[1:]:
+                    t0 = time.perf_counter()
+                    ok, b = t.update(cache[f])
+                    secs += time.perf_counter() - t0
+                    steps += 1
+                    pred.append(b if ok else (0, 0, 0, 0))
+                    conf.append(1.0 if ok else 0.0)
+                fms.append(f_max(boxes[1:], present[1:], np.array(pred, float), np.array(conf)))
+            out[f"{name}_{peer}"] = {"f_final": round(float(np.mean(fms)), 4), "std": round(float(np.std(fms)), 4),
+                                     "objects": len(fms), "steps_per_s_decode_excluded": round(steps / max(secs, 1e-9), 1)}
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(sys.argv[1:])))
