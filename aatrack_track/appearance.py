@@ -39,6 +39,8 @@ class DCFParams:
     """Relative scales searched each frame."""
     scale_smoothing: float = 0.3
     """Weight of the newly found scale."""
+    init_rotations: tuple[float, ...] = (-30.0, -15.0, 15.0, 30.0)
+    """Extra training samples at these in-plane rotations (degrees) of the first patch: targets turn."""
 
 
 @dataclass
@@ -159,6 +161,18 @@ class DCF:
         X = self._feat(image, self.centre, side)
         self.A = self.Y[None] * np.conj(X)
         self.B = (X * np.conj(X)).real.sum(0) + self.p.lam
+        if self.p.init_rotations:
+            patch = self._patch(image, self.centre, side)
+            c = (self.p.size / 2 - 0.5, self.p.size / 2 - 0.5)
+            for a in self.p.init_rotations:
+                M = cv2.getRotationMatrix2D(c, a, 1.0)
+                Xr = np.fft.fft2(self._feature_map(cv2.warpAffine(patch, M, patch.shape[1::-1],
+                                                                  borderMode=cv2.BORDER_REPLICATE)) * self.window)
+                self.A += self.Y[None] * np.conj(Xr)
+                self.B += (Xr * np.conj(Xr)).real.sum(0) + self.p.lam
+            k = 1 + len(self.p.init_rotations)
+            self.A /= k
+            self.B /= k
         self.peak0 = 1.0
         s = self._respond(X)
         self.peak0 = float(s.max()) or 1.0
