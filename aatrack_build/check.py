@@ -21,7 +21,7 @@ from aatrack_core.fsutil import atomic_write_text
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info
 
-CODE = ("aatrack_build.quality",)
+CODE = ("aatrack_build.quality", "aatrack_build.pictures")
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,13 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         for key, lim, ge in (("idf1", cfg.min_idf1, True), ("moving_precision", cfg.min_moving_precision, True),
                              ("moving_recall", cfg.min_moving_recall, True), ("occlusion_f1", cfg.min_occlusion_f1, True)):
             c.add(f"truth: {key}", k[key] >= lim, k[key], lim, enforce=t)
-    report = {"sequence": m.name, "passed": not c.failed(), "checks": c.items, "truth": truth,
+    pics = {}
+    if di is not None and tr is not None and not c.failed():
+        from . import pictures
+
+        pics["depth"] = str(pictures.depth_preview(layout, m, layout.viz / "depth_preview.jpg").relative_to(layout.dir))
+        pics["tracks"] = str(pictures.tracks_preview(layout, m, layout.viz / "tracks_preview.jpg").relative_to(layout.dir))
+    report = {"sequence": m.name, "passed": not c.failed(), "pictures": pics, "checks": c.items, "truth": truth,
               "paper_counts": {"seq0": [63, 45], "seq1": [27, 25]}}
     atomic_write_text(layout.quality, json.dumps(report, indent=2, default=float))
     summary = layout.dir / "quality.txt"
