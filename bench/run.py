@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 OUT = Path(__file__).resolve().parent / "out"
+BENCH_SEQ = __import__("os").environ.get("BENCH_SEQ", "seq0")  # a built generated sequence
 BENCHES = {}
 
 
@@ -128,7 +129,7 @@ def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres) -> dict:
 @bench
 def sfm_vs_exhaustive() -> dict:
     """SfM seconds per frame by phase: ours (focal prior, sequential matching, tuned mapping) against COLMAP's
-    defaults with exhaustive matching, side by side on the same frames of the generated seq1 (default profile)."""
+    defaults with exhaustive matching, side by side on the same frames of a generated sequence (BENCH_SEQ, default seq0; default profile)."""
     import numpy as np
 
     from aatrack_build.pipeline import Pipeline
@@ -136,7 +137,7 @@ def sfm_vs_exhaustive() -> dict:
     from aatrack_core import schema
 
     n = int(__import__("os").environ.get("BENCH_SFM_FRAMES", "80"))
-    p = Pipeline(mf.load("seq1"))
+    p = Pipeline(mf.load(BENCH_SEQ))
     p.run(until="ingest")
     names = schema.read_parquet(p.layout.frames, "frames").to_pydict()["image_name"][:n]
     truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])[:n]
@@ -153,7 +154,7 @@ def sfm_vs_exhaustive() -> dict:
 @bench
 def depth_bake() -> dict:
     """Depth baking frames/s at the default profile's size and at 1920x1080, bytes per frame on disk, and
-    DepthMaps.at() for 1,000 pixels (median of 200 calls, frame cached), on the structure of the built seq1."""
+    DepthMaps.at() for 1,000 pixels (median of 200 calls, frame cached), on the structure of the built BENCH_SEQ (default seq0)."""
     import numpy as np
 
     from aatrack_build import depth
@@ -163,7 +164,7 @@ def depth_bake() -> dict:
     from aatrack_core.depth import DepthMaps
     from aatrack_core.geometry import intrinsics_matrix, qvec_to_rotmat
 
-    p = Pipeline(mf.load("seq1"))
+    p = Pipeline(mf.load(BENCH_SEQ))
     p.run(until="depth")
     lay = p.layout
     poses = schema.read_parquet(lay.poses, "poses").to_pydict()
@@ -204,7 +205,7 @@ def depth_bake() -> dict:
 
 @bench
 def tracker_speed() -> dict:
-    """Tracker steps per second per variant and appearance model on seq1 (frames decoded beforehand, so decode
+    """Tracker steps per second per variant and appearance model on BENCH_SEQ (frames decoded beforehand, so decode
     excluded; 'decode included' adds the measured JPEG decode time per frame), one process."""
     import cv2
     import numpy as np
@@ -213,7 +214,7 @@ def tracker_speed() -> dict:
     from aatrack_track.run import track_object
     from aatrack_track.sequence import Sequence
 
-    seq = Sequence(mf.load("seq1"), Path(__file__).resolve().parent.parent / "build")
+    seq = Sequence(mf.load(BENCH_SEQ), Path(__file__).resolve().parent.parent / "build")
     objs = seq.objects()[:6]
     frames = sorted({int(f) for o in objs for f in seq.object(o)["frames"]})
     t0 = time.perf_counter()
