@@ -44,9 +44,10 @@ class Config:
     max_piece_m: float = 10.0
     """Clusters wider than this are split (recursively, at the median of their widest axis) into convex pieces,
     so neighbouring canopies and non-convex buildings are not bridged by one hull."""
-    grow_m: float = -0.2
+    grow_m: float = -0.5
     """Push hull vertices outwards by this much; negative shrinks (the outermost points of a canopy are the
-    noisiest: on seq1, -0.2 m gave 81 % structure recall at 2.9 % false structure, 0 gave 85 % at 4.3 %)."""
+    noisiest: on seq0, every 10th frame, -0.5 m gave 87 % structure recall at 2.5 % false structure,
+    -0.35 m 91 % at 3.2 %, -0.2 m 94 % at 4.1 %)."""
     structure_label_m: float = 0.5
     """A ray's first hit counts as structure when it is this far nearer than the ground."""
     max_ground_range_m: float = 400.0
