@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -26,7 +25,6 @@ def depth_preview(layout: Layout, m: mf.Manifest, out: Path, n: int = 3) -> Path
     frames = [f for f, ok in zip(dm.rows["frame"], dm.rows["has_depth"]) if ok]
     picks = [frames[int(k)] for k in np.linspace(0, len(frames) - 1, n)]
     _, images = mf.input_paths(m, layout)
-    names = json.loads("[]")
     import pyarrow.parquet as pq
 
     names = pq.read_table(layout.frames, columns=["image_name"]).column(0).to_pylist()
