@@ -272,7 +272,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             f = int(f)
             if not cams.ok[f]:
                 continue
-            exp_box, zc = exp[f]
+            exp_box, _ = exp[f]
             ev = []
             if f in det_at:
                 i = det_at[f]

@@ -90,7 +90,7 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
         seq = _sequence(name, str(root))
         for tid in seq.objects():
             o = seq.object(tid)
-            if len(o["frames"]) < cfg.min_frames or o["present"].sum() == 0 if "present" in o else len(o["frames"]) < cfg.min_frames:
+            if len(o["frames"]) < cfg.min_frames:
                 continue
             for v in cfg.variants:
                 for a in cfg.appearance:
