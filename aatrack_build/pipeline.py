@@ -220,6 +220,9 @@ class Pipeline:
             avail = [n for n in names if implemented(STAGES[n])]
             until = avail[-1]
         plan = self.upstream(until)
+        for name in names:  # a typo in any stage's config stops the build before hours of work, not after
+            if implemented(STAGES[name]):
+                self.config(name)
         forced = set(self.downstream(force)) if force else set()
         self._fresh_cache = {}
         results = []
