@@ -18,7 +18,7 @@ $(STAMP): requirements.txt pyproject.toml
 ## Generate the default sequences, run every build stage on them, then the data-quality checks
 ## (a failed check is reported in build/<seq>/quality.txt; `aatrack check` itself exits 1 on it).
 dataset: venv
-	$(VENV)/bin/aatrack build seq0 seq1 --until tracks
+	$(VENV)/bin/aatrack build seq0 seq1 --until tracks --jobs 2
 	$(VENV)/bin/aatrack check seq0 seq1 || echo "make dataset: some quality checks failed, see build/seq0/quality.txt and build/seq1/quality.txt"
 
 ## The test suite (what CI runs).

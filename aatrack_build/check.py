@@ -128,6 +128,15 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         x, y, w, h = (np.array(tr[k]) for k in ("x", "y", "w", "h"))
         bad = int(((x < 0) | (y < 0) | (x + w > W + 1e-3) | (y + h > H + 1e-3)).sum())
         c.add("track boxes inside the image", bad == 0, bad, 0)
+        # occlusion flags only inside tracks: a flagged row lies within its track's detected span
+        span: dict[int, list[int]] = {}
+        for t, f, src in zip(tr["track_id"], tr["frame"], tr["source"]):
+            if src == "detected":
+                s = span.setdefault(t, [f, f])
+                s[0], s[1] = min(s[0], f), max(s[1], f)
+        outside = sum(1 for t, f, o in zip(tr["track_id"], tr["frame"], tr["occluded"])
+                      if o and (t not in span or not span[t][0] <= f <= span[t][1]))
+        c.add("occlusion flags only inside tracks", outside == 0, outside, 0)
         ntr = len(set(tr["track_id"]))
         c.add("moving tracks", ntr >= cfg.min_tracks, ntr, cfg.min_tracks)
     # stamps match files

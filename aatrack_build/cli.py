@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from aatrack_core import manifest as mf
-from aatrack_core.errors import AatrackError, ConfigError
+from aatrack_core.errors import AatrackError, ConfigError, StageError
 from aatrack_core.ui import console, out
 
 app = typer.Typer(
@@ -49,11 +49,41 @@ def build(
     seqs: SeqArg,
     until: Annotated[Optional[str], typer.Option(help="Last stage to run (default: every available stage).")] = None,
     force: Annotated[Optional[str], typer.Option(help="Rerun this stage and everything downstream of it.")] = None,
+    jobs: Annotated[int, typer.Option(help="Build this many sequences at once, each in its own process (mapping is mostly single-threaded, so 2 fill 2 cores).")] = 1,
     root: RootOpt = None,
 ):
     """Run every stage that is missing or stale (skips fresh ones)."""
-    for m in _manifests(seqs):
+    ms = _manifests(seqs)
+    if jobs > 1 and len(ms) > 1:
+        _build_parallel(ms, until, force, jobs, root)
+        return
+    for m in ms:
         _pipeline(m, root).run(until=until, force=force)
+
+
+def _build_parallel(ms: list[mf.Manifest], until, force, jobs: int, root) -> None:
+    """One `aatrack build` process per sequence, at most ``jobs`` at a time; progress bars off, log lines kept."""
+    import subprocess
+    import time
+
+    env = {**os.environ, "AATRACK_NO_PROGRESS": "1"}
+    todo, running, failed = list(ms), {}, []
+    while todo or running:
+        while todo and len(running) < jobs:
+            m = todo.pop(0)
+            cmd = [sys.executable, "-m", "aatrack_build.cli", "build", str(m.path)]
+            for opt, val in (("--until", until), ("--force", force), ("--root", _root(root))):
+                if val is not None:
+                    cmd += [opt, str(val)]
+            running[m.name] = subprocess.Popen(cmd, env=env)
+        for name, proc in list(running.items()):
+            if proc.poll() is not None:
+                del running[name]
+                if proc.returncode != 0:
+                    failed.append(f"{name} (exit {proc.returncode})")
+        time.sleep(0.2)
+    if failed:
+        raise StageError(f"build failed for {', '.join(failed)}; its error is printed above")
 
 
 @app.command("build-depth", epilog="Example: aatrack build-depth seq1")
@@ -83,13 +113,30 @@ def status(seqs: SeqArg, verify: Annotated[bool, typer.Option(help="Re-read ever
         out.print(t)
 
 
-@app.command(epilog="Example: aatrack check tiny   (builds what is missing first; exit 1 when a check fails)")
-def check(seqs: SeqArg, root: RootOpt = None):
-    """Data-quality checks of a built sequence: schemas, consistency, thresholds, errors against truth."""
+@app.command(epilog="Example: aatrack check tiny   |   aatrack check seq0 --build   (exit 1 when a check fails)")
+def check(seqs: SeqArg,
+          build: Annotated[bool, typer.Option(help="Build whatever is missing or stale first (default: check the artifacts as they are).")] = False,
+          root: RootOpt = None):
+    """Data-quality checks of a built sequence: schemas, consistency, thresholds, errors against truth.
+
+    Without --build nothing is rebuilt: a damaged artifact is reported, not silently replaced.
+    """
+    failed = []
     for m in _manifests(seqs):
         p = _pipeline(m, root)
-        p.run(until="check")
+        try:
+            if build:
+                p.run(until="check")
+            else:
+                p.run_only("check")
+        except StageError as e:
+            if len(seqs) == 1:
+                raise
+            console.print(f"[red]Error:[/] {e}", soft_wrap=True)
+            failed.append(m.name)
         out.print(f"wrote {p.layout.quality} and {p.layout.dir / 'quality.txt'}")
+    if failed:
+        raise StageError(f"checks failed for {', '.join(failed)}")
 
 
 @app.command(epilog="Example: aatrack track all   |   aatrack track seq1 --object 3 --variant 3d --video out.mp4")
@@ -134,6 +181,22 @@ def track(
     table = run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps), out_dir=r / "results")
     out.print((r / "results" / "results.md").read_text())
     out.print(f"wrote {r / 'results'}/results.md, results.csv, results.json, f_curves.png, f_final.png")
+
+
+@app.command(epilog="Example: aatrack viz seq0   |   aatrack viz tiny --no-video")
+def viz(seqs: SeqArg,
+        video: Annotated[bool, typer.Option(help="Also run the 3d tracker on one object and write its overlay video.")] = True,
+        object_id: Annotated[Optional[int], typer.Option("--object", help="Track for the video (default: the longest occluded one).")] = None,
+        root: RootOpt = None):
+    """Pictures of a built sequence: AU-AIR boxes, tracks with occlusion flags, depth maps, the 3D scene (PNG + PLY),
+    tracks on the ground plane, a tracker overlay video and the results plots."""
+    from . import viz as v
+    from .pipeline import DEFAULT_BUILD_ROOT
+
+    r = _root(root) or DEFAULT_BUILD_ROOT
+    for m in _manifests(seqs):
+        for p in v.write_all(r, m, video=video, track_id=object_id):
+            out.print(f"wrote {p}")
 
 
 @app.command("manifests", epilog="Example: aatrack manifests")

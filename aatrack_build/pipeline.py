@@ -244,6 +244,15 @@ class Pipeline:
         self.cache.save()
         return results
 
+    def run_only(self, name: str) -> None:
+        """Run one stage on the artifacts as they are, building nothing upstream (``aatrack check``)."""
+        if not self.layout.dir.is_dir() or not any(self.read_stamp(d) for d in self.upstream(name) if d != name):
+            raise ConfigError(f"nothing is built for {self.manifest.name} under {self.layout.root}: "
+                              f"run `aatrack build {self.manifest.name}` first")
+        self.config(name)
+        self._run_stage(name)
+        self.cache.save()
+
     def _run_stage(self, name: str) -> None:
         mod = self.module(name)
         cfg = self.config(name)

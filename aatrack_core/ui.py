@@ -27,7 +27,7 @@ def progress(items: Iterable[T], description: str, total: int | None = None) -> 
             total = len(items)  # type: ignore[arg-type]
         except TypeError:
             total = None
-    if quiet() or not sys.stderr.isatty():
+    if quiet() or not sys.stderr.isatty() or os.environ.get("AATRACK_NO_PROGRESS", "") not in ("", "0"):
         yield from items
         return
     cols = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()]

@@ -1,6 +1,7 @@
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,24 @@ os.environ.setdefault("AATRACK_QUIET", "1")
 def write_manifest(path: Path, body: str) -> Path:
     path.write_text(body)
     return path
+
+
+@pytest.fixture
+def cli(monkeypatch, capsys):
+    """Run ``aatrack ARGS...`` in this process, as the shell would: returns (exit code, stderr, stdout)."""
+    from aatrack_build.cli import main
+
+    def run(*args):
+        monkeypatch.setattr(sys, "argv", ["aatrack", *map(str, args)])
+        code = 0
+        try:
+            main()
+        except SystemExit as e:
+            code = e.code
+        cap = capsys.readouterr()
+        return code, cap.err.strip(), cap.out
+
+    return run
 
 
 @pytest.fixture

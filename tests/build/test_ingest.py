@@ -6,29 +6,16 @@ untouched.
 """
 
 import json
-import sys
 
 import pytest
 
 from aatrack_build import ingest
-from aatrack_build.cli import main
 from aatrack_build.pipeline import Pipeline
 from aatrack_core import manifest as mf
 from aatrack_core import schema
 from aatrack_core.fsutil import sha256_file
 
 from ..conftest import SAMPLE
-
-
-def run_cli(monkeypatch, capsys, *args) -> tuple[int, str]:
-    monkeypatch.setattr(sys, "argv", ["aatrack", *map(str, args)])
-    code = 0
-    try:
-        main()
-    except SystemExit as e:
-        code = e.code
-    cap = capsys.readouterr()
-    return code, cap.err.strip()
 
 
 def test_every_record_and_box_of_the_real_sample(tmp_path):
@@ -193,16 +180,16 @@ CORPUS = {
 
 
 @pytest.mark.parametrize("case", list(CORPUS))
-def test_bad_input_gets_one_clear_line_and_leaves_earlier_artifacts(case, sample_copy, monkeypatch, capsys):
+def test_bad_input_gets_one_clear_line_and_leaves_earlier_artifacts(case, sample_copy, cli):
     s = sample_copy
-    code, _ = run_cli(monkeypatch, capsys, "build", s["manifest"], "--until", "ingest", "--root", s["root"])
+    code, _, _ = cli("build", s["manifest"], "--until", "ingest", "--root", s["root"])
     assert code == 0
     layout = Pipeline(mf.load(str(s["manifest"])), s["root"]).layout
     before = {p: sha256_file(p) for p in (layout.frames, layout.detections, layout.ingest_report)}
     s["data"] = json.loads(s["ann"].read_text())
     breaker, words = CORPUS[case]
     breaker(s)
-    code, err = run_cli(monkeypatch, capsys, "build", s["manifest"], "--until", "ingest", "--root", s["root"])
+    code, err, _ = cli("build", s["manifest"], "--until", "ingest", "--root", s["root"])
     assert code == 1
     assert err.startswith("Error: ") and len(err.splitlines()) == 1, err
     for w in words:
@@ -212,33 +199,33 @@ def test_bad_input_gets_one_clear_line_and_leaves_earlier_artifacts(case, sample
     assert not list(layout.dir.glob(".*.tmp*"))
 
 
-def test_manifest_pointing_nowhere(tmp_path, monkeypatch, capsys):
+def test_manifest_pointing_nowhere(tmp_path, cli):
     man = tmp_path / "nowhere.toml"
     man.write_text(f'name = "nowhere"\n[source]\nkind = "auair"\nannotations = "{tmp_path / "missing.json"}"\n'
                    f'images = "{tmp_path}"\n')
-    code, err = run_cli(monkeypatch, capsys, "build", man, "--until", "ingest", "--root", tmp_path / "b")
+    code, err, _ = cli("build", man, "--until", "ingest", "--root", tmp_path / "b")
     assert code == 1 and len(err.splitlines()) == 1
     assert "missing.json" in err and "not found" in err
     man.write_text(f'name = "nowhere"\n[source]\nkind = "auair"\nannotations = "{SAMPLE / "annotations.json"}"\n'
                    f'images = "{tmp_path / "no_images"}"\n')
-    code, err = run_cli(monkeypatch, capsys, "build", man, "--until", "ingest", "--root", tmp_path / "b")
+    code, err, _ = cli("build", man, "--until", "ingest", "--root", tmp_path / "b")
     assert code == 1 and "no_images" in err and "image folder not found" in err
 
 
-def test_manifest_with_a_typo(tmp_path, monkeypatch, capsys):
+def test_manifest_with_a_typo(tmp_path, cli):
     man = tmp_path / "typo.toml"
     man.write_text('name = "typo"\n[source]\nkind = "synth"\n[stages.sfm]\nmax_featurs = 10\n')
-    code, err = run_cli(monkeypatch, capsys, "build", man, "--until", "sfm", "--root", tmp_path / "b")
+    code, err, _ = cli("build", man, "--until", "sfm", "--root", tmp_path / "b")
     assert code == 1 and len(err.splitlines()) == 1
     assert "typo.toml" in err and "max_featurs" in err
 
 
-def test_sequence_too_short_to_reconstruct(sample_copy, monkeypatch, capsys):
+def test_sequence_too_short_to_reconstruct(sample_copy, cli):
     s = sample_copy
     d = json.loads(s["ann"].read_text())
     d["annotations"] = sorted(d["annotations"], key=lambda r: r["image_name"])[:2]
     s["ann"].write_text(json.dumps(d))
-    code, err = run_cli(monkeypatch, capsys, "build", s["manifest"], "--until", "sfm", "--root", s["root"])
+    code, err, _ = cli("build", s["manifest"], "--until", "sfm", "--root", s["root"])
     assert code == 1 and len(err.splitlines()) == 1
     assert "frames.parquet" in err and "2 frame(s) is too short to reconstruct" in err
     layout = Pipeline(mf.load(str(s["manifest"])), s["root"]).layout

@@ -1,0 +1,79 @@
+"""`aatrack check` on the freshly built tiny sequence, and on deliberately damaged copies of it."""
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from aatrack_core import schema
+
+
+@pytest.fixture
+def damaged(tiny_build, tmp_path):
+    """A copy of the built tiny sequence under tmp_path (the root to pass to --root)."""
+    shutil.copytree(tiny_build.layout.dir, tmp_path / "tiny")
+    return tmp_path
+
+
+def test_fresh_build_passes_and_says_what_it_checked(tiny_build, cli):
+    q = json.loads(tiny_build.layout.quality.read_text())
+    assert q["passed"]
+    names = {c["check"] for c in q["checks"]}
+    for need in ("a pose row per frame", "registered fraction", "mean reprojection error px", "plane inlier ratio",
+                 "depth for every registered frame", "depth maps readable and of the indexed size",
+                 "depth coverage (worst frame)", "one row per (track, frame)", "track boxes inside the image",
+                 "detection boxes inside the image", "occlusion flags only inside tracks", "frames match manifest",
+                 "stamp sfm matches its files", "truth: camera error after Sim(3), % of path", "truth: idf1"):
+        assert need in names, need
+    for art in ("frames", "detections", "poses", "points", "tracks", "depth_index"):
+        assert f"schema:{art}.parquet" in names
+    text = (tiny_build.layout.dir / "quality.txt").read_text()
+    assert text.startswith("tiny: PASSED")
+    code, err, out = cli("check", "tiny", "--root", tiny_build.layout.root)
+    assert code == 0 and "quality.json" in out
+
+
+def _fails(cli, root, *words):
+    code, err, _ = cli("check", "tiny", "--root", root)
+    assert code == 1, err
+    assert err.startswith("Error: tiny: ") and len(err.splitlines()) == 1, err
+    for w in words:
+        assert w in err, (w, err)
+    q = json.loads((root / "tiny" / "quality.json").read_text())
+    assert not q["passed"]
+    return q
+
+
+def test_truncated_parquet_fails_the_check(damaged, cli):
+    p = damaged / "tiny" / "tracks.parquet"
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    q = _fails(cli, damaged, "schema:tracks.parquet", "stamp tracks matches its files")
+    bad = [c for c in q["checks"] if c["check"] == "schema:tracks.parquet"][0]
+    assert "tracks.parquet" in bad["value"]
+
+
+def test_depth_map_of_the_wrong_size_fails_the_check(damaged, cli):
+    d = damaged / "tiny" / "depth"
+    f = sorted(d.glob("*.npz"))[3]
+    with np.load(f) as z:
+        arrays = dict(z)
+    arrays["depth"] = arrays["depth"][:-2]
+    np.savez_compressed(f, **arrays)
+    q = _fails(cli, damaged, "depth maps readable and of the indexed size = 1")
+    bad = [c for c in q["checks"] if c["check"] == "depth maps readable and of the indexed size"][0]
+    assert f.name in bad["detail"]
+
+
+def test_track_row_outside_the_image_fails_the_check(damaged, cli):
+    p = damaged / "tiny" / "tracks.parquet"
+    t = pq.read_table(p).to_pydict()
+    t["x"][5] = 10_000.0
+    schema.write_parquet(t, "tracks", p)
+    _fails(cli, damaged, "track boxes inside the image = 1 (limit 0)")
+
+
+def test_check_of_nothing_built(tmp_path, cli):
+    code, err, _ = cli("check", "tiny", "--root", tmp_path)
+    assert code == 1 and "nothing is built for tiny" in err and "aatrack build tiny" in err

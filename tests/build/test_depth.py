@@ -1,0 +1,46 @@
+"""Depth maps of the tiny sequence against its true depth (limits: the issue's; tiny measured 0.32 % ground AbsRel,
+90 % of structure pixels marked nearer, 1.5 % of pure-ground pixels marked structure)."""
+
+import numpy as np
+
+from aatrack_build import quality
+from aatrack_core import schema
+from aatrack_core.depth import DepthMaps, ground_depth
+
+
+def test_depth_against_truth(tiny_build):
+    d = quality.depth(tiny_build.layout)
+    assert d["frames_evaluated"] == 40 and d["structure_pixels"] > 1000
+    assert d["ground_median_abs_rel_pct"] <= 2.0
+    assert d["structure_marked_nearer_pct"] >= 80.0
+    assert d["ground_marked_structure_pct"] <= 3.0
+
+
+def test_depth_for_every_registered_frame_and_exact_ground(tiny_build):
+    lay = tiny_build.layout
+    idx = schema.read_parquet(lay.depth_index, "depth_index").to_pydict()
+    poses = schema.read_parquet(lay.poses, "poses").to_pydict()
+    assert idx["frame"] == poses["frame"] and idx["has_depth"] == poses["registered"]
+    dm = DepthMaps(lay.depth)
+    f = dm.frames()[len(dm.frames()) // 2]
+    g = dm.grid(f)
+    H, W = g["depth"].shape
+    rng = np.random.default_rng(0)
+    uv = rng.uniform([0, 0], [W * g["stride"], H * g["stride"]], (500, 2))
+    z = dm.at(f, uv)
+    s = g["stride"]
+    cells = g["structure"][(uv[:, 1] // s).astype(int), (uv[:, 0] // s).astype(int)]
+    assert (~cells).sum() > 100
+    # ground pixels: exactly the plane's depth (eqs. 4-6), not the grid's
+    np.testing.assert_allclose(z[~cells], ground_depth(g["K"], g["R"], g["t"], uv[~cells]), rtol=1e-9)
+    # and the plane's depth agrees with the ground-frame pose: the ray hits z = 0
+    R, t, K = g["R"], g["t"], g["K"]
+    C = -R.T @ t
+    ray = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))])
+    X = C + (z[:, None] * ray) @ R
+    np.testing.assert_allclose(X[~cells, 2], 0.0, atol=1e-6)
+    # structure is nearer than the ground behind it
+    if cells.any():
+        assert np.all(z[cells] < ground_depth(K, R, t, uv[cells]) + 1e-3)
+    # outside the image: unknown
+    assert np.isnan(dm.at(f, np.array([[-5.0, 10.0], [W * s + 3.0, 10.0]]))).all()

@@ -1,0 +1,121 @@
+"""A build survives SIGKILL, skips what is fresh, reruns exactly what a change touches, and never uses a damaged artifact."""
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from aatrack_build.pipeline import Pipeline
+from aatrack_core.fsutil import sha256_file
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _outputs(p: Pipeline, stages=None) -> dict[str, str]:
+    """Every output file of the finished stages, by path relative to the sequence folder, with its checksum."""
+    out = {}
+    for s in stages or [s.name for s in p.stages()]:
+        stamp = p.read_stamp(s)
+        assert stamp is not None, f"{s} did not finish"
+        for rel in stamp["outputs"]:
+            path = p.layout.dir / rel
+            files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]
+            for f in files:
+                out[f.relative_to(p.layout.dir).as_posix()] = sha256_file(f)
+    return out
+
+
+def _copy(tiny_build, root: Path) -> Pipeline:
+    shutil.copytree(tiny_build.layout.dir, root / "tiny")
+    return Pipeline(tiny_build.manifest, root)
+
+
+def _kill_during(root: Path, force: str, ready, timeout: float = 300) -> None:
+    """Start `aatrack build tiny --force STAGE` and SIGKILL it once ready(layout_dir) is true."""
+    env = {**os.environ, "AATRACK_QUIET": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "aatrack_build.cli", "build", "tiny", "--root", str(root),
+                             "--force", force], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.time()
+    try:
+        while not ready(root / "tiny"):
+            assert proc.poll() is None, f"the build ended before it could be killed: {proc.stderr.read().decode()[-500:]}"
+            assert time.time() - t0 < timeout
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+
+
+def _mapping_started(d: Path) -> bool:
+    ph = d / ".work" / "sfm" / "phases.json"
+    return ph.exists() and "match" in json.loads(ph.read_text())
+
+
+def _some_depth_baked(d: Path) -> bool:
+    m = d / ".work" / "depth" / "maps"
+    return m.is_dir() and len(list(m.glob("0*.npz"))) >= 5
+
+
+@pytest.mark.parametrize("stage,ready", [("sfm", _mapping_started), ("depth", _some_depth_baked)])
+def test_sigkill_then_rerun_gives_the_uninterrupted_artifacts(tiny_build, tmp_path, stage, ready):
+    reference = _outputs(tiny_build)
+    p = _copy(tiny_build, tmp_path)
+    _kill_during(tmp_path, stage, ready)
+    assert not p.layout.stamp(stage).exists()  # the killed stage does not pass for finished
+    assert p.state(stage).status == "missing"
+    p.run(until="check")
+    got = _outputs(p)
+    assert got.keys() == reference.keys()
+    assert [k for k in got if got[k] != reference[k]] == []
+
+
+def test_nothing_changed_skips_every_stage_quickly(tiny_build, tmp_path):
+    p = _copy(tiny_build, tmp_path)
+    p.run(until="check")  # first run on the copy: checksums of the moved files are computed once
+    env = {**os.environ, "AATRACK_QUIET": "0"}
+    t0 = time.time()
+    r = subprocess.run([sys.executable, "-m", "aatrack_build.cli", "build", "tiny", "--root", str(tmp_path), "--until",
+                        "check"], cwd=ROOT, env=env, capture_output=True, text=True)
+    wall = time.time() - t0
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count("fresh, skipped") == len(p.stages())
+    # the limit is generous for a loaded CI machine; make bench measures it properly
+    assert wall < 10, wall
+
+
+def test_a_change_reruns_exactly_the_stages_downstream(tiny_build, tmp_path):
+    _copy(tiny_build, tmp_path)
+    m = tiny_build.manifest
+    for stage, change, rerun in (("depth", {"grid_width": 240}, ["depth", "tracks", "check"]),
+                                 ("tracks", {"cut_ratio": 0.7}, ["tracks", "check"])):
+        p = Pipeline(dataclasses.replace(m, stages={**m.stages, stage: {**m.stages.get(stage, {}), **change}}), tmp_path)
+        st = {s.stage: s for s in p.status()}
+        assert st[stage].status == "stale" and f"config changed: {next(iter(change))}" in st[stage].reason
+        res = {s.stage: s.status for s in p.run(until="check")}
+        assert [k for k, v in res.items() if v == "built"] == rerun, res
+
+
+def test_a_damaged_artifact_is_detected_and_rebuilt_never_used(tiny_build, tmp_path):
+    p = _copy(tiny_build, tmp_path)
+    reference = _outputs(tiny_build)
+    f = p.layout.dir / "depth" / "000010.npz"
+    data = bytearray(f.read_bytes())
+    data[100] ^= 0xFF  # same size: only the checksum can tell
+    f.write_bytes(data)
+    os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 1))
+    st = {s.stage: s for s in p.status()}
+    assert st["depth"].status == "stale" and "does not match its checksum" in st["depth"].reason
+    assert st["tracks"].status == "stale"
+    res = {s.stage: s.status for s in p.run(until="check")}
+    assert res["depth"] == "built" and res["sfm"] == "skipped"
+    assert sha256_file(f) == reference["depth/000010.npz"]

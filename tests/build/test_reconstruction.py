@@ -1,0 +1,92 @@
+"""sfm and cloud on the tiny generated sequence, through the real pycolmap and Open3D, measured against its truth.
+
+Limits are the issue's acceptance figures (tiny measured: 100 % registered, Sim(3) error 0.08 % of the path,
+metric error 0.06-0.09 % of altitude, scale error -0.25 %, ground normal 0.09-0.54 deg over repeated builds).
+"""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from aatrack_build import colmap, quality
+from aatrack_build.pipeline import Pipeline
+from aatrack_core import schema
+from aatrack_core.errors import StageError
+
+
+def test_model_opens_in_colmap_and_poses_have_a_row_per_frame(tiny_build):
+    lay = tiny_build.layout
+    rec = colmap.read_model(lay.sfm / "model")
+    poses = schema.read_parquet(lay.poses_sfm, "poses").to_pydict()
+    frames = schema.read_parquet(lay.frames, "frames").to_pydict()
+    assert poses["frame"] == frames["frame"] and poses["image_name"] == frames["image_name"]
+    assert rec.num_reg_images() == sum(poses["registered"])
+    names = {im.name for im in rec.images.values() if im.has_pose}
+    assert names == {n for n, r in zip(poses["image_name"], poses["registered"]) if r}
+    report = json.loads((lay.sfm / "report.json").read_text())
+    assert set(report["s_per_frame"]) == {"extract", "match", "map"}
+    assert report["registered"] == rec.num_reg_images() and report["unregistered_frames"] == [
+        i for i, r in enumerate(poses["registered"]) if not r]
+    assert any(p.name.startswith("colmap.INFO") for p in (lay.sfm / "log").iterdir())
+    # the observation counts are the model's
+    for im in rec.images.values():
+        i = poses["image_name"].index(im.name)
+        assert poses["observations"][i] == im.num_points3D
+
+
+def test_reconstruction_against_truth(tiny_build):
+    e = quality.reconstruction(tiny_build.layout)
+    assert e["registered_fraction"] >= 0.98
+    assert e["camera_error_sim3_pct_of_path"] <= 0.5
+    assert e["camera_error_metric_pct_of_altitude"] <= 2.0
+    assert abs(e["scale_error_pct"]) <= 2.0
+    assert e["ground_normal_error_deg"] <= 1.0
+
+
+def test_cloud_keeps_every_point_with_its_reason(tiny_build):
+    lay = tiny_build.layout
+    rec = colmap.read_model(lay.sfm / "model")
+    pts = schema.read_parquet(lay.points, "points").to_pydict()
+    assert len(pts["status"]) == rec.num_points3D()
+    st = np.array(pts["status"])
+    assert {"kept", "near_camera", "statistical"} <= set(st)
+    plane = schema.read_json(lay.ground_plane, "ground_plane")
+    xyz = np.array(pts["xyz"])
+    kept = xyz[st == "kept"]
+    # ground frame: the plane is z = 0; nothing kept lies clearly below it
+    assert np.quantile(kept[:, 2], 0.01) > -3 * plane["inlier_rms_m"] - 0.05
+    # no kept point is near a camera
+    poses = schema.read_parquet(lay.poses, "poses").to_pydict()
+    C = np.array(poses["centre"])[np.array(poses["registered"])]
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(C).query(kept)
+    assert d.min() > 0.25 * np.median(C[:, 2]) * 0.99
+    assert lay.points_ply.exists() and lay.points_ply.stat().st_size > 1000
+
+
+@pytest.fixture
+def tiny_copy(tiny_build, tmp_path):
+    """A throw-away copy of the built tiny sequence (for changes and damage)."""
+    shutil.copytree(tiny_build.layout.dir, tmp_path / "tiny", symlinks=True)
+    return lambda stages=None: Pipeline(
+        dataclasses.replace(tiny_build.manifest, stages={**tiny_build.manifest.stages, **(stages or {})}), tmp_path)
+
+
+def test_a_bad_plane_stops_the_stage_with_its_numbers(tiny_copy):
+    p = tiny_copy({"cloud": {"min_inlier_ratio": 0.999}})
+    with pytest.raises(StageError, match=r"ground plane fits badly: \d+\.\d % of \d+ points are inliers"):
+        p.run(until="cloud")
+    assert not p.layout.stamp("cloud").exists()
+
+
+def test_too_few_registered_frames_is_explicit(tiny_copy):
+    """Provoked by asking for more than there is; the sfm rerun is the real one (about 30 s on tiny)."""
+    p = tiny_copy({"sfm": {"min_registered_fraction": 1.01}})
+    with pytest.raises(StageError) as e:
+        p.run(until="sfm")
+    msg = str(e.value)
+    assert "sfm registered 40/40 frames (100.0 % < 101 %)" in msg and "Try overlap" in msg and "COLMAP log" in msg

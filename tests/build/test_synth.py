@@ -1,0 +1,84 @@
+"""The generated AU-AIR-format sequence: format, truth, consistency of the flight log, and a resumable, reproducible render."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aatrack_build.pipeline import Pipeline
+from aatrack_core import schema
+from aatrack_core.fsutil import sha256_file
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_output_is_in_auair_format_with_its_quirks(tiny_build):
+    lay = tiny_build.layout
+    data = json.loads(lay.annotations.read_text())
+    assert set(data) >= {"annotations", "categories"}
+    r = data["annotations"][0]
+    for k in ("image_name", "time", "longtitude", "latitude", "altitude", "linear_x", "angle_psi", "bbox"):
+        assert k in r, k
+    assert set(r["time"]) == {"year", "month", "day", "hour", "min", "sec", "ms"}
+    assert len(data["annotations"]) == 40
+    assert all(isinstance(b["class"], int) and 0 <= b["class"] < len(data["categories"]) for a in data["annotations"]
+               for b in a["bbox"])
+
+
+def test_flight_log_agrees_with_the_true_camera(tiny_build):
+    lay = tiny_build.layout
+    frames = schema.read_parquet(lay.frames, "frames").to_pydict()
+    truth = schema.read_parquet(lay.truth / "poses.parquet", "truth_poses").to_pydict()
+    C = np.array(truth["centre"])
+    alt = np.array(frames["altitude_m"])
+    # barometer noise 0.15 m around the true height above the ground (z = 0)
+    assert np.abs(alt - C[:, 2]).max() < 1.0 and np.abs(np.median(alt - C[:, 2])) < 0.3
+    # GPS: metres from the first fix (about 1 m correlated noise)
+    lat, lon = np.array(frames["latitude"]), np.array(frames["longitude"])
+    north = (lat - lat[0]) * 111_320.0
+    east = (lon - lon[0]) * 111_320.0 * np.cos(np.deg2rad(lat[0]))
+    d_gps = np.hypot(north, east)
+    d_true = np.linalg.norm(C[:, :2] - C[0, :2], axis=1)
+    assert np.abs(d_gps - d_true).max() < 4.0
+
+
+def test_truth_has_a_fully_hidden_moving_object_detected_elsewhere(tiny_build):
+    lay = tiny_build.layout
+    of = schema.read_parquet(lay.truth / "object_frames.parquet", "truth_object_frames").to_pydict()
+    ob = schema.read_parquet(lay.truth / "objects.parquet", "truth_objects").to_pydict()
+    moving = {o for o, m in zip(ob["oid"], ob["moving"]) if m}
+    hidden = {o for o, v, inside in zip(of["oid"], of["visible_fraction"], of["in_image"]) if v == 0 and inside >= 1}
+    seen = {o for o, d in zip(of["oid"], of["detected"]) if d}
+    assert moving & hidden & seen
+
+
+def test_killed_render_resumes_to_the_same_bytes(tiny_build, tmp_path):
+    """SIGKILL in the middle of rendering, run again: the output is byte-identical to the uninterrupted build."""
+    env = {**os.environ, "AATRACK_QUIET": "1"}
+    cmd = [sys.executable, "-m", "aatrack_build.cli", "build", "tiny", "--root", str(tmp_path), "--until", "synth"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    work = tmp_path / "tiny" / ".work" / "synth"
+    t0 = time.time()
+    while len(list(work.glob("0*.json"))) < 10:
+        assert proc.poll() is None and time.time() - t0 < 300
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the renderer's worker processes too
+    proc.wait(30)
+    p = Pipeline(tiny_build.manifest, tmp_path)
+    assert p.state("synth").status == "missing"
+    done_before = len(list(work.glob("0*.json")))
+    assert 10 <= done_before < 40
+    p.run(until="synth")
+    ref = tiny_build.layout
+    for sub in ("source", "truth"):
+        a = sorted(f.relative_to(ref.dir) for f in (ref.dir / sub).rglob("*") if f.is_file())
+        b = sorted(f.relative_to(p.layout.dir) for f in (p.layout.dir / sub).rglob("*") if f.is_file())
+        assert a == b
+        diff = [f for f in a if sha256_file(ref.dir / f) != sha256_file(p.layout.dir / f)]
+        assert diff == [], diff[:5]
