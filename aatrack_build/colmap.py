@@ -74,7 +74,15 @@ def match_sequential(db: Path, overlap: int, threads: int, quadratic: bool = Fal
     po.overlap = overlap
     po.quadratic_overlap = quadratic
     po.loop_detection = False
-    pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+    pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, verification_options=_verification(),
+                              device=pycolmap.Device.cpu)
+
+
+def _verification() -> pycolmap.TwoViewGeometryOptions:
+    """Geometric verification with a fixed RANSAC seed: each pair's result no longer depends on which thread ran it."""
+    v = pycolmap.TwoViewGeometryOptions()
+    v.ransac.random_seed = 0
+    return v
 
 
 def match_exhaustive(db: Path, threads: int) -> None:
@@ -94,6 +102,7 @@ class MapOptions:
     global_ba_iterations: int = 50
     global_ba_refinements: int = 5
     ignore_redundant_points: bool = False
+    init_min_tri_angle_deg: float = 16.0
     defaults: bool = False
 
 
@@ -110,6 +119,9 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
         o.ba_global_max_num_iterations = opt.global_ba_iterations
         o.ba_global_max_refinements = opt.global_ba_refinements
         o.mapper.ba_global_ignore_redundant_points3D = opt.ignore_redundant_points
+        o.mapper.init_min_tri_angle = opt.init_min_tri_angle_deg
+        o.mapper.num_threads = opt.threads
+        o.mapper.random_seed = opt.seed
         o.extract_colors = True
     else:
         o.num_threads = opt.threads

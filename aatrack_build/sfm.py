@@ -45,10 +45,19 @@ class Config:
     quadratic_overlap: bool = True
     """Also match frames 2^k apart (helps close small loops and bridge weak frames)."""
     threads: int = 2
+    """Threads for feature extraction and matching."""
+    map_threads: int = 1
+    """Threads for mapping. Bundle adjustment of the sizes met here is single-threaded in COLMAP anyway, and one
+    thread makes the model bit-for-bit reproducible (two gave different bytes on tiny, 12 % faster on seq1)."""
+    init_min_tri_angle_deg: float = 4.0
+    """Triangulation angle the initial pair needs (COLMAP default 16: a drone's small baselines fail that twice and
+    COLMAP searches all pairs again each time; 4 saves about 30 s per sequence)."""
     global_ba_ratio: float = 1.5
     """Run global bundle adjustment when the model grew by this factor (COLMAP default 1.1)."""
-    global_ba_iterations: int = 30
-    global_ba_refinements: int = 2
+    global_ba_iterations: int = 10
+    """Iterations of each global bundle adjustment (COLMAP default 50). On seq1's first 250 frames, 10 instead of 30
+    with one refinement cut mapping from 1.18 to 0.48 s/frame at 0.20 % instead of 0.19 % camera error."""
+    global_ba_refinements: int = 1
     """Retriangulate-and-adjust rounds of each global bundle adjustment (COLMAP default 5)."""
     ignore_redundant_points: bool = True
     """Leave redundant 3D points out of global bundle adjustment (much faster on long sequences)."""
@@ -126,7 +135,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         bar = iter(progress(range(len(names)), "sfm: registering frames"))
         next(bar, None)
         models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
-            threads=cfg.threads, refine_focal=cfg.refine_focal, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
+            threads=cfg.map_threads, refine_focal=cfg.refine_focal, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
+            init_min_tri_angle_deg=cfg.init_min_tri_angle_deg,
             global_ba_iterations=cfg.global_ba_iterations, global_ba_refinements=cfg.global_ba_refinements,
             ignore_redundant_points=cfg.ignore_redundant_points), on_image=lambda: next(bar, None))
         for _ in bar:
