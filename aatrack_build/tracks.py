@@ -37,8 +37,6 @@ class Config:
     """Largest distance between a track's predicted position and a detection in the next frame."""
     gate_growth_m: float = 0.6
     """Extra gate radius per frame a track has been hidden."""
-    max_gap_frames: int = 40
-    """A track that stays unmatched longer than this (8 s at 5 fps) ends."""
     velocity_smoothing: float = 0.5
     """Weight of the newest velocity measurement (exponential smoothing)."""
     stitch_max_frames: int = 30
@@ -47,6 +45,12 @@ class Config:
     """... when the speed needed to bridge the gap is within this of the tracklets' own speeds ..."""
     stitch_max_colour: float = 12.0
     """... and their mean colours (CIELAB) differ by less than this."""
+    stitch_max_unexplained_frac: float = 0.2
+    """... and at most this fraction of the gap's frames (plus one) would have shown the object in plain view:
+    well inside the image, big enough to detect and not behind structure in the depth map."""
+    link_max_gap_frames: int = 5
+    """Frame-to-frame linking bridges at most this many missing frames; longer gaps are left to stitching, which
+    checks that the object could have been hidden."""
     min_detections: int = 5
     """Tracks with fewer detections are dropped."""
     moving_min_extent_m: float = 3.0
@@ -62,6 +66,12 @@ class Config:
     track's usual ratio (its 75th percentile): the box was cut short by an occluder."""
     min_gap_for_occlusion: int = 2
     """Gaps at least this long are occlusions; a shorter gap with no other evidence is a missed detection."""
+    gap_min_inside: float = 0.6
+    """A gap frame is occlusion evidence only when at least this fraction of the expected box is inside the image
+    (AU-AIR-style detectors drop vehicles that are mostly outside the frame: that is not an occlusion) ..."""
+    gap_min_box_px: float = 15.0
+    """... and the interpolated box is at least this many pixels on its short side (the detector's limit, 12 px,
+    plus a margin for the interpolation's error)."""
     use_cut: bool = True
     """Use the cut-box evidence."""
     use_overlap: bool = False
@@ -70,6 +80,82 @@ class Config:
 
 def outputs(layout: Layout) -> list[Path]:
     return [layout.tracks, layout.tracks_report]
+
+
+def inputs(layout: Layout, m: mf.Manifest, cfg: Config) -> list[Path]:
+    return [Path(m.source.tracks)] if m.source.tracks else []
+
+
+def import_annotations(path: Path, frames: dict, cams: "Cameras", cfg: Config) -> dict:
+    """Hand-made AU-AIR-Track style annotations -> tracks.parquet rows (same schema, source 'manual').
+
+    CSV with a header: track_id, image_name or frame, x, y, w, h (pixels, top-left corner), occluded (0/1,
+    true/false), and optionally class_id (AU-AIR class index, default 1 = Car). A row that cannot be used stops
+    the import with the file, the row and the field.
+    """
+    import csv
+
+    from aatrack_core.errors import InputError
+
+    if not path.exists():
+        raise InputError(path, "track annotation file not found")
+    W, H = frames["width"][0], frames["height"][0]
+    by_name = {n: i for i, n in enumerate(frames["image_name"])}
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        cols = set(reader.fieldnames or [])
+        need = {"track_id", "x", "y", "w", "h", "occluded"}
+        if need - cols or not ({"frame", "image_name"} & cols):
+            missing = sorted(need - cols) or ["frame or image_name"]
+            raise InputError(path, f"header lacks {', '.join(missing)} (has: {', '.join(sorted(cols)) or 'nothing'})",
+                             record="header")
+        raw = list(reader)
+    rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
+                            "ground_xy", "class_id")}
+    seen: dict[tuple[int, int], int] = {}
+    for n, r in enumerate(raw, start=2):  # line numbers as an editor shows them
+        def num(k, cast=float):
+            try:
+                return cast(r[k])
+            except (TypeError, ValueError):
+                raise InputError(path, f"must be a number, got {r.get(k)!r}", record=f"line {n}", field=k) from None
+        if "image_name" in cols and r.get("image_name"):
+            if r["image_name"] not in by_name:
+                raise InputError(path, f"{r['image_name']!r} is not a frame of this sequence", record=f"line {n}",
+                                 field="image_name")
+            f = by_name[r["image_name"]]
+        else:
+            f = num("frame", int)
+            if not 0 <= f < len(frames["frame"]):
+                raise InputError(path, f"frame {f} outside 0..{len(frames['frame']) - 1}", record=f"line {n}", field="frame")
+        t = num("track_id", int)
+        x, y, w, h = (num(k) for k in ("x", "y", "w", "h"))
+        if w <= 0 or h <= 0 or x < -1 or y < -1 or x + w > W + 1 or y + h > H + 1:
+            raise InputError(path, f"box {x:g},{y:g},{w:g},{h:g} is not inside the {W}x{H} image", record=f"line {n}",
+                             field="x")
+        occ = str(r["occluded"]).strip().lower()
+        if occ not in ("0", "1", "true", "false", "yes", "no"):
+            raise InputError(path, f"must be 0/1 or true/false, got {r['occluded']!r}", record=f"line {n}", field="occluded")
+        if (t, f) in seen:
+            raise InputError(path, f"track {t} has two rows for frame {f} (also line {seen[(t, f)]})", record=f"line {n}",
+                             field="frame")
+        seen[(t, f)] = n
+        occluded = occ in ("1", "true", "yes")
+        xy = [np.nan, np.nan]
+        if cams.ok[f]:
+            xy = list(cams.to_ground(f, np.array([[x + w / 2, y + h / 2]]), cfg.centre_height_m)[0])
+        x0, y0 = max(x, 0.0), max(y, 0.0)
+        for k, v in (("track_id", t), ("frame", f), ("x", x0), ("y", y0), ("w", min(w, W - x0)), ("h", min(h, H - y0)),
+                     ("source", "manual"), ("det_id", -1), ("occluded", occluded),
+                     ("evidence", "manual" if occluded else ""), ("ground_xy", xy),
+                     ("class_id", num("class_id", int) if r.get("class_id") not in (None, "") else 1)):
+            rows[k].append(v)
+    if not rows["frame"]:
+        raise InputError(path, "no annotation rows")
+    order = sorted(range(len(rows["frame"])), key=lambda i: (rows["track_id"][i], rows["frame"][i]))
+    out = {k: [v[i] for i in order] for k, v in rows.items()}
+    out["ground_xy"] = np.array(out["ground_xy"], float).reshape(-1, 2)
+    return out
 
 
 class Cameras:
@@ -134,7 +220,7 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config) -> list[list[int]
         for i in ids:
             tracks.append({"ids": [i], "pos": xy[i], "vel": np.zeros(2), "last": f, "alive": True})
         for t in tracks:
-            if t["alive"] and f - t["last"] > cfg.max_gap_frames:
+            if t["alive"] and f - t["last"] > cfg.link_max_gap_frames:
                 t["alive"] = False
     return [t["ids"] for t in tracks]
 
@@ -160,8 +246,36 @@ def box_colours(frames: dict, det: dict, image_dir: Path) -> np.ndarray:
     return out
 
 
-def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarray, cfg: Config, fps: float) -> list[list[int]]:
-    """Join tracklets whose end and start are plausibly one object hidden in between (greedy by cost)."""
+def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls: int, cams: "Cameras",
+                           depth: DepthMaps, cfg: Config, W: int, H: int) -> int:
+    """Frames strictly between f1 and f0 where an object moving straight from p1 to p0 would have been in plain
+    view (well inside the image, big enough to detect, no structure in front of it) and yet was not detected."""
+    dims = CLASS_DIMS.get(cls, CLASS_DIMS[1])
+    d = p0 - p1
+    yaw = float(np.arctan2(d[1], d[0])) if np.linalg.norm(d) > 0.1 else 0.0
+    n = 0
+    for f in range(f1 + 1, f0):
+        if not cams.ok[f]:
+            continue
+        xy = p1 + d * (f - f1) / (f0 - f1)
+        box, zc = cams.box_of(f, xy, yaw, dims)
+        if zc <= 0:
+            continue
+        inside = _clip(box, W, H)
+        if inside[2] * inside[3] < cfg.gap_min_inside * box[2] * box[3] or min(inside[2], inside[3]) < cfg.gap_min_box_px:
+            continue  # out of view or too small to be detected: the gap is explained
+        if _depth_occluded(depth, cams, f, xy, yaw, dims, cfg, W, H):
+            continue  # behind structure: the gap is explained
+        n += 1
+    return n
+
+
+def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarray, cfg: Config, fps: float,
+           plausible=None) -> list[list[int]]:
+    """Join tracklets whose end and start are plausibly one object hidden in between (greedy by cost).
+
+    ``plausible(a_end_xy, b_start_xy, f_end, f_start, cls)`` may veto a join (a gap the object could not have
+    been hidden in)."""
     fr = np.array(det["frame"])
     info_ = []
     for g in groups:
@@ -181,7 +295,8 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             need = np.linalg.norm(B["p0"] - A["p1"]) / dt * fps
             dv = abs(need - 0.5 * (A["v1"] + B["v0"]))
             dc = float(np.linalg.norm(A["c"] - B["c"]))
-            if dv <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour:
+            if dv <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour and (
+                    plausible is None or plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"]))):
                 cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + dt / cfg.stitch_max_frames, a, b))
     nxt, prv = {}, {}
     for _, a, b in sorted(cand):
@@ -213,12 +328,26 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     depth = DepthMaps(layout.depth, cache_frames=4)
     n = len(frames["frame"])
     W, H = frames["width"][0], frames["height"][0]
+    if m.source.tracks:
+        rows = import_annotations(Path(m.source.tracks), frames, cams, cfg)
+        schema.write_parquet(rows, "tracks", layout.tracks)
+        report = {"imported_from": str(m.source.tracks), "moving_tracks": len(set(rows["track_id"])),
+                  "occluded_tracks": len({t for t, o in zip(rows["track_id"], rows["occluded"]) if o}),
+                  "rows": len(rows["frame"]), "occluded_rows": int(sum(rows["occluded"]))}
+        atomic_write_text(layout.tracks_report, json.dumps(report, indent=2))
+        info(f"  imported {report['moving_tracks']} tracks ({report['occluded_tracks']} occluded at some point), "
+             f"{report['rows']} rows from {m.source.tracks}")
+        return layout.tracks
     groups = link(n, cams, det, cfg)
     xy = det["_xy"]
     _, image_dir = mf.input_paths(m, layout)
     colour = box_colours(frames, det, image_dir)
     n_before = len(groups)
-    groups = stitch([g for g in groups if len(g) >= 2], det, xy, colour, cfg, m.sample_rate_hz)
+    def plausible(p1, p0, f1, f0, c):
+        n_vis = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
+        return n_vis <= cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1
+
+    groups = stitch([g for g in groups if len(g) >= 2], det, xy, colour, cfg, m.sample_rate_hz, plausible)
     boxes = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
     cls = np.array(det["class_id"])
     rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
@@ -284,7 +413,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             else:
                 src, did = "interpolated", -1
                 b = _interp_box(f, fr, boxes[ids], exp_box, cams, path, yaw, dims, allf, W, H)
-                if gap_len[k] >= cfg.min_gap_for_occlusion:
+                inside = _clip(exp_box, W, H)
+                frac = inside[2] * inside[3] / max(exp_box[2] * exp_box[3], 1e-6)
+                explained = frac < cfg.gap_min_inside or min(b[2], b[3]) < cfg.gap_min_box_px
+                if gap_len[k] >= cfg.min_gap_for_occlusion and not explained:
                     ev.append("gap")
             if _depth_occluded(depth, cams, f, path[k], yaw[k], dims, cfg, W, H):
                 ev.append("depth")

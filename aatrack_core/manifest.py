@@ -33,6 +33,9 @@ class Source:
     """auair: last video frame number to take (inclusive); -1 = to the end."""
     stride: int = 1
     """auair: keep every stride-th frame of the range."""
+    tracks: Path | None = None
+    """Hand-made AU-AIR-Track style annotations (CSV: track_id, image_name or frame, x, y, w, h, occluded
+    [, class_id]); when set, the tracks stage imports them instead of linking the detections."""
 
 
 @dataclass(frozen=True)
@@ -106,7 +109,7 @@ def load(name_or_path: str) -> Manifest:
             raise ConfigError(f"{path}: [source] unknown key '{k}' (allowed: {', '.join(sorted(fields))})")
     if src["kind"] not in ("synth", "auair"):
         raise ConfigError(f"{path}: [source] kind must be 'synth' or 'auair', not {src['kind']!r}")
-    for k in ("annotations", "images"):
+    for k in ("annotations", "images", "tracks"):
         if k in src:
             src[k] = _expand(src[k], path.parent)
     if src["kind"] == "auair":

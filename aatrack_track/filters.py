@@ -87,6 +87,11 @@ def clusters(uv: np.ndarray, w: np.ndarray, radius: float, max_clusters: int = 6
     return out
 
 
+def cluster_summary(uv: np.ndarray, w: np.ndarray, cl: list[np.ndarray]) -> list[tuple[np.ndarray, float]]:
+    """(weighted centre in pixels, total weight) of each cluster, for pictures and videos."""
+    return [(np.average(uv[c], axis=0, weights=w[c] + 1e-12), float(w[c].sum())) for c in cl if len(c)]
+
+
 def flat(sm: ScoreMap, peak: float, spread: float) -> bool:
     s = sm.scores
     pk = float(s.max())
@@ -156,6 +161,7 @@ class PF2D:
         conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
         self.m.update(img, self.est, self.size, conf)
         return np.r_[self.est - self.size / 2, self.size], conf, {"score": sm, "particles": self.X[:, :2],
+                                                                  "clusters": cluster_summary(self.X[:, :2], self.w, cl),
                                                                   "occluded": False}
 
 
@@ -225,7 +231,7 @@ class PF3D:
             self.occluded = occ_frac >= p.occluded_fraction or is_flat
         if self.occluded:  # use the prediction
             self.est = pred
-            return self._output(f, sm, pred, True, particles=uv)
+            return self._output(f, sm, pred, True, particles=uv, clusters=cluster_summary(uv, self.w, cl))
         k = int(p.redistribute * n)
         idx = rng.choice(n, k, replace=False)
         half = sm.scores.shape[0] / 2 * sm.cell_px
@@ -243,9 +249,9 @@ class PF3D:
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
         best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - pred))
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
-        return self._output(f, sm, self.est, False, particles=uv)
+        return self._output(f, sm, self.est, False, particles=uv, clusters=cluster_summary(uv, self.w, cl))
 
-    def _output(self, f, sm: ScoreMap, xy, occluded, particles=None):
+    def _output(self, f, sm: ScoreMap, xy, occluded, particles=None, clusters=None):
         uv, z = self.seq.project(f, xy, self.hz)
         size = self.size_z / max(z[0], 1e-3)
         # the appearance model's own scale estimate refines the size slowly
@@ -256,7 +262,8 @@ class PF3D:
             self.m.update(self.seq.image(f), uv[0], size, conf)
         else:
             conf *= 0.5
-        return np.r_[uv[0] - size / 2, size], conf, {"score": sm, "particles": particles, "occluded": occluded}
+        return np.r_[uv[0] - size / 2, size], conf, {"score": sm, "particles": particles, "clusters": clusters or [],
+                                                     "occluded": occluded}
 
 
 VARIANTS = {"original": Original, "2d": PF2D, "3d": PF3D}

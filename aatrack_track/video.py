@@ -1,4 +1,5 @@
-"""Overlay video of a tracker run: ground truth, the tracker's box, particles and a score-map inset."""
+"""Overlay video of a tracker run: ground truth, the tracker's box, particles, clusters (yellow rings sized by weight)
+and a score-map inset."""
 
 from __future__ import annotations
 
@@ -21,6 +22,11 @@ def write_video(seq, res: dict, path: Path, fps: float = 5.0) -> Path:
         if pts is not None:
             for u, v in np.asarray(pts)[::3]:
                 cv2.circle(img, (int(u), int(v)), 1, (255, 255, 0), -1)
+        cl = dbg.get("clusters") or []
+        wmax = max((wt for _, wt in cl), default=1.0)
+        for c, wt in cl:
+            r = int(4 + 10 * wt / max(wmax, 1e-9))
+            cv2.circle(img, (int(c[0]), int(c[1])), r, (0, 255, 255), 1, cv2.LINE_AA)
         b = res["pred"][k]
         cv2.rectangle(img, (int(b[0]), int(b[1])), (int(b[0] + b[2]), int(b[1] + b[3])),
                       (0, 0, 255) if not dbg.get("occluded") else (255, 0, 255), 2)

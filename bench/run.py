@@ -239,6 +239,24 @@ def tracker_speed() -> dict:
 
 
 @bench
+def noop_rebuild() -> dict:
+    """Wall seconds of `aatrack build seq0 seq1 --until tracks` when nothing changed (every stage skipped), as a user
+    runs it from the shell: interpreter start, imports, checksums from the cache. Median of 5."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    cmd = [str(root / ".venv" / "bin" / "aatrack"), "build", "seq0", "seq1", "--until", "tracks"]
+    subprocess.run(cmd, capture_output=True, check=False)  # warm the checksum cache
+    ts, skipped = [], None
+    for _ in range(5):
+        t0 = time.perf_counter()
+        r = subprocess.run(cmd, capture_output=True, text=True, env={**__import__("os").environ, "AATRACK_QUIET": "0"})
+        ts.append(time.perf_counter() - t0)
+        skipped = r.stderr.count("fresh, skipped")
+    return {"median_s": round(statistics.median(ts), 3), "stages_skipped": skipped, "exit_code": r.returncode}
+
+
+@bench
 def peers() -> dict:
     """OpenCV CSRT and KCF (opencv-contrib, in .venv-peers) on the same objects and protocol as `aatrack track`."""
     import subprocess
