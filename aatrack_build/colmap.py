@@ -103,6 +103,7 @@ class MapOptions:
     global_ba_refinements: int = 5
     ignore_redundant_points: bool = False
     init_min_tri_angle_deg: float = 16.0
+    global_ba_function_tolerance: float = 0.0
     defaults: bool = False
 
 
@@ -118,6 +119,7 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
         o.ba_global_points_ratio = opt.global_ba_ratio
         o.ba_global_max_num_iterations = opt.global_ba_iterations
         o.ba_global_max_refinements = opt.global_ba_refinements
+        o.ba_global_function_tolerance = opt.global_ba_function_tolerance
         o.mapper.ba_global_ignore_redundant_points3D = opt.ignore_redundant_points
         o.mapper.init_min_tri_angle = opt.init_min_tri_angle_deg
         o.mapper.num_threads = opt.threads

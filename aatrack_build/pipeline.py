@@ -43,7 +43,9 @@ GRAPH: tuple[StageDef, ...] = (
     StageDef("cloud", ("sfm",), "aatrack_build.cloud", "filter the cloud, RANSAC ground plane, metric ground frame"),
     StageDef("depth", ("cloud",), "aatrack_build.depth", "bake a depth map for every registered frame"),
     StageDef("tracks", ("depth",), "aatrack_build.tracks", "link detections into tracks with occlusion flags"),
-    StageDef("check", ("tracks",), "aatrack_build.check", "data-quality checks -> quality.json"),
+    # check reads every artifact (and truth/), so all of them are its inputs
+    StageDef("check", ("synth", "ingest", "sfm", "cloud", "depth", "tracks"), "aatrack_build.check",
+             "data-quality checks -> quality.json"),
 )
 STAGES = {s.name: s for s in GRAPH}
 
@@ -125,8 +127,8 @@ class Pipeline:
         mod = self.module(name)
         own = list(mod.inputs(self.layout, self.manifest, self.config(name))) if hasattr(mod, "inputs") else []
         for d in self.deps(name):
-            # truth/ is for checks and benchmarks only: no stage reads it, so it is no stage's input
-            own.extend(p for p in self.module(d).outputs(self.layout) if p != self.layout.truth)
+            # truth/ is for checks and benchmarks only: no building stage reads it, so it is only check's input
+            own.extend(p for p in self.module(d).outputs(self.layout) if p != self.layout.truth or name == "check")
         return own
 
     def code_version(self, name: str) -> str:

@@ -4,7 +4,8 @@ CPU SIFT with one shared camera (a focal-length prior from the camera's field
 of view), sequential matching in frame order, incremental mapping; the largest
 model is kept and the others are reported. Outputs: the sparse model in
 COLMAP's binary files (``sfm/model/``), ``sfm/poses_sfm.parquet`` and
-``sfm/report.json``; COLMAP's own log goes to ``sfm/log/``. A killed run
+``sfm/report.json``; COLMAP's own log goes to ``sfm/log/`` and wall times per phase to ``sfm/timing.json``
+(neither is a checksummed output: they differ from run to run). A killed run
 resumes after the last finished phase (features, matches).
 """
 
@@ -52,8 +53,13 @@ class Config:
     init_min_tri_angle_deg: float = 4.0
     """Triangulation angle the initial pair needs (COLMAP default 16: a drone's small baselines fail that twice and
     COLMAP searches all pairs again each time; 4 saves about 30 s per sequence)."""
-    global_ba_ratio: float = 1.5
-    """Run global bundle adjustment when the model grew by this factor (COLMAP default 1.1)."""
+    global_ba_ratio: float = 3.0
+    """Run global bundle adjustment when the model grew by this factor (COLMAP default 1.1). Sequential video
+    keeps local bundle adjustment well conditioned; on seq1's first 250 frames 3.0 instead of 1.5 mapped in
+    0.47 instead of 0.67 s/frame at 0.195 % instead of 0.202 % camera error (side by side, one run each)."""
+    global_ba_function_tolerance: float = 1e-5
+    """Stop a global bundle adjustment when the cost changes by less than this fraction (COLMAP: 0, i.e. always
+    run every iteration). Same 250 frames: 0.37 instead of 0.47 s/frame, same 0.195 % camera error."""
     global_ba_iterations: int = 10
     """Iterations of each global bundle adjustment (COLMAP default 50). On seq1's first 250 frames, 10 instead of 30
     with one refinement cut mapping from 1.18 to 0.48 s/frame at 0.20 % instead of 0.19 % camera error."""
@@ -136,7 +142,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         next(bar, None)
         models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
             threads=cfg.map_threads, refine_focal=cfg.refine_focal, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
-            init_min_tri_angle_deg=cfg.init_min_tri_angle_deg,
+            init_min_tri_angle_deg=cfg.init_min_tri_angle_deg, global_ba_function_tolerance=cfg.global_ba_function_tolerance,
             global_ba_iterations=cfg.global_ba_iterations, global_ba_refinements=cfg.global_ba_refinements,
             ignore_redundant_points=cfg.ignore_redundant_points), on_image=lambda: next(bar, None))
         for _ in bar:
@@ -159,9 +165,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "camera": {"model": next(iter(rec.cameras.values())).model.name,
                    "params": list(map(float, next(iter(rec.cameras.values())).params))},
         "focal_prior_px": camera_params(cfg, W, H)[0],
-        "timing_s": {k: round(v, 2) for k, v in timing.items()},
-        "s_per_frame": {k.replace("_s", ""): round(v / len(names), 4) for k, v in timing.items()},
     }
+    # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
+    timing_report = {"timing_s": {k: round(v, 2) for k, v in timing.items()},
+                     "s_per_frame": {k.replace("_s", ""): round(v / len(names), 4) for k, v in timing.items()}}
     if frac < cfg.min_registered_fraction:
         raise StageError(f"sfm registered {sum(reg)}/{len(names)} frames ({100 * frac:.1f} % < "
                          f"{100 * cfg.min_registered_fraction:.0f} %); other models: {others}. Unregistered: "
@@ -188,6 +195,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "reproj_error": [r["error"] if r else np.nan for r in rows],
     }, "poses", tmp / "poses_sfm.parquet")
     atomic_write_text(tmp / "report.json", json.dumps(report, indent=2))
+    atomic_write_text(tmp / "timing.json", json.dumps(timing_report, indent=2))
     publish(tmp, layout.sfm)
     shutil.rmtree(work, ignore_errors=True)
     msg = f"  registered {sum(reg)}/{len(names)} frames, {report['points']} points, {err:.2f} px"

@@ -41,10 +41,14 @@ class Config:
     """Weight of the newest velocity measurement (exponential smoothing)."""
     stitch_max_frames: int = 30
     """Tracklets are stitched across hidden stretches up to this long (6 s at 5 fps) ..."""
-    stitch_speed_slack_ms: float = 1.5
+    stitch_speed_slack_ms: float = 3.0
     """... when the speed needed to bridge the gap is within this of the tracklets' own speeds ..."""
-    stitch_max_colour: float = 12.0
+    stitch_speed_drop_ms: float = 4.0
+    """... or below them by at most this (a chord around the ring is shorter than the path; vehicles slow down) ..."""
+    stitch_max_colour: float = 25.0
     """... and their mean colours (CIELAB) differ by less than this."""
+    # Measured (generated truth): with the "could it have been hidden" veto the speed and colour limits could be
+    # widened from 1.5 m/s and 12 to these: seq0 IDF1 0.90 -> 0.92, occlusion F1 0.77 -> 0.81; seq1 IDF1 0.96 -> 0.99.
     stitch_max_unexplained_frac: float = 0.2
     """... and at most this fraction of the gap's frames (plus one) would have shown the object in plain view:
     well inside the image, big enough to detect and not behind structure in the depth map."""
@@ -293,9 +297,10 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             if a == b or dt <= 1 or dt > cfg.stitch_max_frames or A["cls"] != B["cls"]:
                 continue
             need = np.linalg.norm(B["p0"] - A["p1"]) / dt * fps
-            dv = abs(need - 0.5 * (A["v1"] + B["v0"]))
+            dv_signed = need - 0.5 * (A["v1"] + B["v0"])
+            dv = abs(dv_signed)
             dc = float(np.linalg.norm(A["c"] - B["c"]))
-            if dv <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour and (
+            if -cfg.stitch_speed_drop_ms <= dv_signed <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour and (
                     plausible is None or plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"]))):
                 cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + dt / cfg.stitch_max_frames, a, b))
     nxt, prv = {}, {}

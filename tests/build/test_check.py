@@ -27,8 +27,9 @@ def test_fresh_build_passes_and_says_what_it_checked(tiny_build, cli):
                  "detection boxes inside the image", "occlusion flags only inside tracks", "frames match manifest",
                  "stamp sfm matches its files", "truth: camera error after Sim(3), % of path", "truth: idf1"):
         assert need in names, need
-    for art in ("frames", "detections", "poses", "points", "tracks", "depth_index"):
-        assert f"schema:{art}.parquet" in names
+    for art in ("frames.parquet", "detections.parquet", "poses.parquet", "sfm/poses_sfm.parquet", "points.parquet",
+                "tracks.parquet", "depth/depth_index.parquet", "ground_plane.json"):
+        assert f"schema:{art}" in names, art
     text = (tiny_build.layout.dir / "quality.txt").read_text()
     assert text.startswith("tiny: PASSED")
     code, err, out = cli("check", "tiny", "--root", tiny_build.layout.root)

@@ -31,14 +31,14 @@ def test_depth_for_every_registered_frame_and_exact_ground(tiny_build):
     s = g["stride"]
     cells = g["structure"][(uv[:, 1] // s).astype(int), (uv[:, 0] // s).astype(int)]
     assert (~cells).sum() > 100
-    # ground pixels: exactly the plane's depth (eqs. 4-6), not the grid's
-    np.testing.assert_allclose(z[~cells], ground_depth(g["K"], g["R"], g["t"], uv[~cells]), rtol=1e-9)
+    # ground pixels: exactly the plane's depth (eqs. 4-6, float32), not the grid's
+    np.testing.assert_allclose(z[~cells], ground_depth(g["K"], g["R"], g["t"], uv[~cells]), rtol=1e-6)
     # and the plane's depth agrees with the ground-frame pose: the ray hits z = 0
     R, t, K = g["R"], g["t"], g["K"]
     C = -R.T @ t
     ray = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))])
     X = C + (z[:, None] * ray) @ R
-    np.testing.assert_allclose(X[~cells, 2], 0.0, atol=1e-6)
+    np.testing.assert_allclose(X[~cells, 2], 0.0, atol=1e-4)
     # structure is nearer than the ground behind it
     if cells.any():
         assert np.all(z[cells] < ground_depth(K, R, t, uv[cells]) + 1e-3)

@@ -96,9 +96,11 @@ def test_nothing_changed_skips_every_stage_quickly(tiny_build, tmp_path):
 def test_a_change_reruns_exactly_the_stages_downstream(tiny_build, tmp_path):
     _copy(tiny_build, tmp_path)
     m = tiny_build.manifest
+    stages = {k: dict(v) for k, v in m.stages.items()}
     for stage, change, rerun in (("depth", {"grid_width": 240}, ["depth", "tracks", "check"]),
                                  ("tracks", {"cut_ratio": 0.7}, ["tracks", "check"])):
-        p = Pipeline(dataclasses.replace(m, stages={**m.stages, stage: {**m.stages.get(stage, {}), **change}}), tmp_path)
+        stages.setdefault(stage, {}).update(change)  # changes accumulate, as in an edited manifest
+        p = Pipeline(dataclasses.replace(m, stages={k: dict(v) for k, v in stages.items()}), tmp_path)
         st = {s.stage: s for s in p.status()}
         assert st[stage].status == "stale" and f"config changed: {next(iter(change))}" in st[stage].reason
         res = {s.stage: s.status for s in p.run(until="check")}

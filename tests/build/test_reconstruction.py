@@ -27,7 +27,8 @@ def test_model_opens_in_colmap_and_poses_have_a_row_per_frame(tiny_build):
     names = {im.name for im in rec.images.values() if im.has_pose}
     assert names == {n for n, r in zip(poses["image_name"], poses["registered"]) if r}
     report = json.loads((lay.sfm / "report.json").read_text())
-    assert set(report["s_per_frame"]) == {"extract", "match", "map"}
+    timing = json.loads((lay.sfm / "timing.json").read_text())
+    assert set(timing["s_per_frame"]) == {"extract", "match", "map"} and all(v > 0 for v in timing["s_per_frame"].values())
     assert report["registered"] == rec.num_reg_images() and report["unregistered_frames"] == [
         i for i, r in enumerate(poses["registered"]) if not r]
     assert any(p.name.startswith("colmap.INFO") for p in (lay.sfm / "log").iterdir())
