@@ -50,12 +50,28 @@ def _sequence(name: str, root: str) -> Sequence:
     return _SEQ[key]
 
 
+def start_index(obj: dict, size: tuple[int, int], margin: float = 2.0) -> int:
+    """Where a tracker starts on an object: its first frame with the whole object in view — not occluded and its box
+    clear of the image border. A track built from detections often begins as a car comes out from behind a tree
+    or enters through the border; a template learned there is mostly tree or road and the tracker follows that."""
+    W, H = size
+    b = obj["boxes"]
+    clear = ~obj["occluded"] & (b[:, 0] > margin) & (b[:, 1] > margin) & (b[:, 0] + b[:, 2] < W - margin) \
+        & (b[:, 1] + b[:, 3] < H - margin)
+    for ok in (clear, ~obj["occluded"]):
+        idx = np.flatnonzero(ok[:-1])  # at least one frame left to track
+        if len(idx):
+            return int(idx[0])
+    return 0
+
+
 def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: int, keep_debug: bool = False) -> dict:
     obj = seq.object(tid)
     cls, params = APPEARANCE[appearance]
     rng = np.random.default_rng(seed)
     tr = VARIANTS[variant](cls(params), seq, rng)
-    fr, boxes = obj["frames"], obj["boxes"]
+    k0 = start_index(obj, seq.size)
+    fr, boxes, occluded = obj["frames"][k0:], obj["boxes"][k0:], obj["occluded"][k0:]
     if variant == "3d":
         tr.init(int(fr[0]), boxes[0], obj["class_id"])
     else:
@@ -68,7 +84,7 @@ def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: i
         if keep_debug:
             dbg.append(d)
     gt = boxes[1:]
-    present = ~obj["occluded"][1:]
+    present = ~occluded[1:]
     out = {"frames": fr[1:], "gt": gt, "present": present, "pred": np.array(pred).reshape(-1, 4),
            "conf": np.array(conf, float)}
     if keep_debug:

@@ -51,3 +51,18 @@ def test_results_table_written(tiny_build, tmp_path):
     j = json.loads((tmp_path / "results.json").read_text())
     r = j["results"]["tiny"]["3d"]["dcf"]
     assert 0 <= r["f_final"] <= 1 and r["objects"] >= 1
+
+
+def test_tracker_starts_where_the_whole_object_is_in_view():
+    import numpy as np
+
+    from aatrack_track.run import start_index
+
+    boxes = np.array([[0, 50, 30, 20], [5, 50, 30, 20], [10, 50, 30, 20], [20, 50, 30, 20], [30, 50, 30, 20]], float)
+    occluded = np.array([False, True, True, False, False])
+    # frame 0 touches the border, 1-2 are occluded: start at 3
+    assert start_index({"boxes": boxes, "occluded": occluded}, (640, 480)) == 3
+    # nothing clear of the border: the first visible frame
+    assert start_index({"boxes": boxes * [0, 1, 1, 1], "occluded": occluded}, (640, 480)) == 0
+    # never visible: the first frame
+    assert start_index({"boxes": boxes, "occluded": np.ones(5, bool)}, (640, 480)) == 0
