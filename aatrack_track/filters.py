@@ -17,9 +17,10 @@ from .appearance import ScoreMap
 @dataclass(frozen=True)
 class PF2DParams:
     particles: int = 400
-    pos_noise_frac: float = 0.08
-    """Position noise per frame as a fraction of the target size."""
-    vel_noise_frac: float = 0.04
+    pos_noise_frac: float = 0.15
+    """Position noise per frame as a fraction of the target size (seq1, 12 objects, dcf: 0.08 gave f_max 0.26,
+    0.15 gave 0.35: at 5 fps with a moving camera the image motion changes a lot between frames)."""
+    vel_noise_frac: float = 0.1
     redistribute: float = 0.1
     """Fraction of particles redistributed uniformly over the search area when visible."""
     neff_frac: float = 0.5
@@ -39,9 +40,10 @@ class PF2DParams:
 @dataclass(frozen=True)
 class PF3DParams:
     particles: int = 500
-    pos_noise_m: float = 0.25
-    """Gaussian noise on the two ground axes per frame (metres)."""
-    vel_noise_m: float = 0.12
+    pos_noise_m: float = 0.6
+    """Gaussian noise on the two ground axes per frame (metres). Seq1, 12 objects, dcf: 0.25 / 0.12 (this and the
+    velocity noise) gave f_max 0.35, 0.4 / 0.2 gave 0.40, 0.6 / 0.3 gave 0.41 (cars turn and brake at the ring)."""
+    vel_noise_m: float = 0.3
     """Gaussian noise on the ground velocity per frame (metres per frame)."""
     redistribute: float = 0.1
     neff_frac: float = 0.5
