@@ -138,7 +138,7 @@ def sfm_vs_exhaustive() -> dict:
     from aatrack_core import manifest as mf
     from aatrack_core import schema
 
-    n = int(__import__("os").environ.get("BENCH_SFM_FRAMES", "80"))
+    n = int(__import__("os").environ.get("BENCH_SFM_FRAMES", "60"))
     p = Pipeline(mf.load(BENCH_SEQ))
     p.run(until="ingest")
     names = schema.read_parquet(p.layout.frames, "frames").to_pydict()["image_name"][:n]
