@@ -128,10 +128,11 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         x, y, w, h = (np.array(tr[k]) for k in ("x", "y", "w", "h"))
         bad = int(((x < 0) | (y < 0) | (x + w > W + 1e-3) | (y + h > H + 1e-3)).sum())
         c.add("track boxes inside the image", bad == 0, bad, 0)
-        # occlusion flags only inside tracks: a flagged row lies within its track's detected span
+        # occlusion flags only inside tracks: a flagged row lies within the span of its track's observed boxes
+        # (detected or hand-made; interpolated rows only bridge gaps)
         span: dict[int, list[int]] = {}
         for t, f, src in zip(tr["track_id"], tr["frame"], tr["source"]):
-            if src == "detected":
+            if src != "interpolated":
                 s = span.setdefault(t, [f, f])
                 s[0], s[1] = min(s[0], f), max(s[1], f)
         outside = sum(1 for t, f, o in zip(tr["track_id"], tr["frame"], tr["occluded"])

@@ -122,7 +122,8 @@ def check(seqs: SeqArg,
     Without --build nothing is rebuilt: a damaged artifact is reported, not silently replaced.
     """
     failed = []
-    for m in _manifests(seqs):
+    ms = _manifests(seqs)
+    for m in ms:
         p = _pipeline(m, root)
         try:
             if build:
@@ -130,7 +131,7 @@ def check(seqs: SeqArg,
             else:
                 p.run_only("check")
         except StageError as e:
-            if len(seqs) == 1:
+            if len(ms) == 1:
                 raise
             console.print(f"[red]Error:[/] {e}", soft_wrap=True)
             failed.append(m.name)

@@ -250,6 +250,13 @@ def box_colours(frames: dict, det: dict, image_dir: Path) -> np.ndarray:
     return out
 
 
+def _detectable(full: np.ndarray, drawn: np.ndarray, cfg: Config, W: int, H: int) -> bool:
+    """Would a detector have reported this object? Enough of its full box inside the image, and the box it would
+    draw big enough."""
+    inside = _clip(full, W, H)
+    return inside[2] * inside[3] >= cfg.gap_min_inside * full[2] * full[3] and min(drawn[2], drawn[3]) >= cfg.gap_min_box_px
+
+
 def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls: int, cams: "Cameras",
                            depth: DepthMaps, cfg: Config, W: int, H: int) -> int:
     """Frames strictly between f1 and f0 where an object moving straight from p1 to p0 would have been in plain
@@ -265,8 +272,7 @@ def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls
         box, zc = cams.box_of(f, xy, yaw, dims)
         if zc <= 0:
             continue
-        inside = _clip(box, W, H)
-        if inside[2] * inside[3] < cfg.gap_min_inside * box[2] * box[3] or min(inside[2], inside[3]) < cfg.gap_min_box_px:
+        if not _detectable(box, _clip(box, W, H), cfg, W, H):
             continue  # out of view or too small to be detected: the gap is explained
         if _depth_occluded(depth, cams, f, xy, yaw, dims, cfg, W, H):
             continue  # behind structure: the gap is explained
@@ -418,10 +424,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             else:
                 src, did = "interpolated", -1
                 b = _interp_box(f, fr, boxes[ids], exp_box, cams, path, yaw, dims, allf, W, H)
-                inside = _clip(exp_box, W, H)
-                frac = inside[2] * inside[3] / max(exp_box[2] * exp_box[3], 1e-6)
-                explained = frac < cfg.gap_min_inside or min(b[2], b[3]) < cfg.gap_min_box_px
-                if gap_len[k] >= cfg.min_gap_for_occlusion and not explained:
+                if gap_len[k] >= cfg.min_gap_for_occlusion and _detectable(exp_box, b, cfg, W, H):
                     ev.append("gap")
             if _depth_occluded(depth, cams, f, path[k], yaw[k], dims, cfg, W, H):
                 ev.append("depth")

@@ -40,11 +40,11 @@ def _scene(layout: Layout) -> dict:
     return {"xyz": xyz, "rgb": rgb, "cams": cams, "paths": {t: np.array(p) for t, p in paths.items()}}
 
 
-def scene_ply(layout: Layout, out: Path) -> Path:
+def scene_ply(layout: Layout, out: Path, scene: dict | None = None) -> Path:
     """The filtered cloud, a ground-plane quad, the camera path and the object trajectories in one PLY (trimesh)."""
     import trimesh
 
-    s = _scene(layout)
+    s = scene or _scene(layout)
     xyz, cams = s["xyz"], s["cams"]
     lo, hi = np.percentile(xyz[:, :2], 1, axis=0) - 5, np.percentile(xyz[:, :2], 99, axis=0) + 5
     quad = np.array([[lo[0], lo[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0], [lo[0], hi[1], 0]], float)
@@ -76,9 +76,9 @@ def scene_ply(layout: Layout, out: Path) -> Path:
     return out
 
 
-def scene_png(layout: Layout, out: Path, size: tuple[int, int] = (1600, 1000)) -> Path:
+def scene_png(layout: Layout, out: Path, size: tuple[int, int] = (1600, 1000), scene: dict | None = None) -> Path:
     """An oblique 3D view of the same scene (points by their colour, plane grid, camera path red, tracks in colour)."""
-    s = _scene(layout)
+    s = scene or _scene(layout)
     xyz, cams = s["xyz"], s["cams"]
     W, H = size
     centre = np.array([*np.median(xyz[:, :2], axis=0), 0.0])
@@ -96,8 +96,7 @@ def scene_png(layout: Layout, out: Path, size: tuple[int, int] = (1600, 1000)) -
     img = np.full((H, W, 3), 245, np.uint8)
 
     def pix(X):
-        uv, z = project(K, R, t, np.atleast_2d(X))
-        return uv, z
+        return project(K, R, t, np.atleast_2d(X))
 
     # plane grid every 10 m
     g0 = np.floor((centre[:2] - 1.3 * ext) / 10) * 10
@@ -127,9 +126,9 @@ def scene_png(layout: Layout, out: Path, size: tuple[int, int] = (1600, 1000)) -
     return out
 
 
-def ground_plot(layout: Layout, out: Path, width_px: int = 1400) -> Path:
+def ground_plot(layout: Layout, out: Path, width_px: int = 1400, scene: dict | None = None) -> Path:
     """Top view of the ground plane: structure points, camera path and every track (occluded stretches in orange)."""
-    s = _scene(layout)
+    s = scene or _scene(layout)
     xyz, cams = s["xyz"], s["cams"]
     allxy = np.vstack([xyz[:, :2], cams[:, :2]] + [p[:, :2] for p in s["paths"].values()])
     lo, hi = np.percentile(allxy, 0.5, axis=0) - 5, np.percentile(allxy, 99.5, axis=0) + 5
@@ -207,13 +206,14 @@ def write_all(root: Path, m: mf.Manifest, video: bool = True, track_id: int | No
         if not p.exists():
             raise AatrackError(f"{p} is missing: build the sequence first (aatrack build {m.name})")
     v = layout.viz
+    scene = _scene(layout)  # read once for the three scene pictures
     wrote = [
         detections_preview(layout, m, v / "detections.jpg"),
         pictures.tracks_preview(layout, m, v / "tracks_preview.jpg"),
         pictures.depth_preview(layout, m, v / "depth_preview.jpg"),
-        scene_png(layout, v / "scene.png"),
-        scene_ply(layout, v / "scene.ply"),
-        ground_plot(layout, v / "tracks_ground.png"),
+        scene_png(layout, v / "scene.png", scene=scene),
+        scene_ply(layout, v / "scene.ply", scene=scene),
+        ground_plot(layout, v / "tracks_ground.png", scene=scene),
     ]
     if video:
         wrote.append(tracker_video(root, m, v / "tracker_3d.mp4", track_id))

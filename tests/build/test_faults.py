@@ -79,18 +79,14 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_artifacts(tiny_build, tmp_pa
     assert [k for k in got if got[k] != reference[k]] == []
 
 
-def test_nothing_changed_skips_every_stage_quickly(tiny_build, tmp_path):
+def test_nothing_changed_skips_every_stage(tiny_build, tmp_path):
     p = _copy(tiny_build, tmp_path)
     p.run(until="check")  # first run on the copy: checksums of the moved files are computed once
     env = {**os.environ, "AATRACK_QUIET": "0"}
-    t0 = time.time()
     r = subprocess.run([sys.executable, "-m", "aatrack_build.cli", "build", "tiny", "--root", str(tmp_path), "--until",
                         "check"], cwd=ROOT, env=env, capture_output=True, text=True)
-    wall = time.time() - t0
     assert r.returncode == 0, r.stderr
-    assert r.stderr.count("fresh, skipped") == len(p.stages())
-    # the limit is generous for a loaded CI machine; make bench measures it properly
-    assert wall < 10, wall
+    assert r.stderr.count("fresh, skipped") == len(p.stages())  # its time is measured by make bench (noop_rebuild)
 
 
 def test_a_change_reruns_exactly_the_stages_downstream(tiny_build, tmp_path):

@@ -1,6 +1,7 @@
 """Hand-made AU-AIR-Track style annotations enter through the manifest and land in the same tracks schema."""
 
 import dataclasses
+import json
 import shutil
 
 import numpy as np
@@ -46,6 +47,10 @@ def test_import_maps_annotations_onto_the_tracks_schema(tiny_build, tmp_path):
 
     seq = Sequence(p.manifest, tmp_path)
     assert seq.objects() == sorted(set(tr["track_id"]))
+    # and the data-quality check accepts it (occlusion flags inside each track's hand-made span)
+    p.run_only("check")
+    q = {c["check"]: c for c in json.loads(p.layout.quality.read_text())["checks"]}
+    assert q["occlusion flags only inside tracks"]["ok"] and q["one row per (track, frame)"]["ok"]
     # and a change in the file reruns the tracks stage only
     csv.write_text(csv.read_text().replace(",0\n", ",1\n", 1))
     res = {s.stage: s.status for s in p.run(until="tracks")}
