@@ -6,9 +6,11 @@ so a panning or circling camera does not break identities. Tracks follow a
 constant-velocity model; frame-to-frame assignment is a Hungarian matching
 (scipy) on predicted ground distance, gated by a radius that grows while a
 track is hidden. Gaps are bridged with boxes interpolated along the ground
-path and projected back. Occlusion evidence per frame: a gap, scene structure
-in the depth map nearer than the object inside its expected box, a detection
-box cut short of the expected box, or an overlapping nearer box.
+path and projected back. Occlusion evidence per frame: a gap the object could
+have been seen in, or scene structure hiding at least a tenth of the object's
+pixels (its cuboid ray-cast against the depth map's structure, refitted to the
+detection box first); optionally a detection box cut short of the expected box
+or an overlapping nearer box.
 """
 
 from __future__ import annotations
@@ -53,8 +55,16 @@ class Config:
     """... and at most this fraction of the gap's frames (plus one) would have shown the object in plain view:
     well inside the image, big enough to detect and not behind structure in the depth map."""
     link_max_gap_frames: int = 5
+    link_max_colour: float = 20.0
+    """Frame-to-frame linking also needs the box's mean colour (CIELAB) within this of the track's running mean.
+    Measured on seq0: consecutive boxes of one object differ by 1.2 (median) and 14 (99th percentile), boxes of
+    two objects in the same or next frame by 40 (median); with this gate seq0 IDF1 0.938 -> 0.952 and moving
+    recall 0.940 -> 0.955 (a track no longer jumps to a differently coloured car passing within the gate)."""
     """Frame-to-frame linking bridges at most this many missing frames; longer gaps are left to stitching, which
     checks that the object could have been hidden."""
+    heading_half_window: int = 5
+    """A vehicle's heading is the direction of its path's motion from this many frames before to as many after
+    (1, the plain central difference, swung buses round at the image border: seq1 occlusion F1 0.756 -> 0.775)."""
     min_detections: int = 5
     """Tracks with fewer detections are dropped."""
     moving_min_extent_m: float = 3.0
@@ -62,22 +72,30 @@ class Config:
     moving_min_speed_ms: float = 1.0
     """... and its median speed over moving stretches exceeds this (parked cars are distractors)."""
     depth_margin_m: float = 1.0
-    """Depth evidence: a point of the object's cuboid is occluded when the depth map is this much nearer."""
+    """Depth evidence: a pixel of the object is hidden when the depth map's structure is this much nearer."""
     depth_min_fraction: float = 0.1
-    """Occluded when at least this fraction of the cuboid's points (inside the image) are occluded."""
+    """Occluded when at least this fraction of the object's pixels (a cuboid of the class's size, ray-cast on the
+    depth grid, inside the image) are hidden by structure: the truth's rule, visible fraction below 0.9."""
+    depth_smooth_frames: int = 3
+    """The hidden fraction is a running median over this many frames before the threshold."""
+    depth_fit_near_px: float = 24.0
+    """When structure lies within this many pixels of a detected object, its position is refitted first: the
+    detection box is the box of the visible part, so its edges away from the occluder pin the object."""
     cut_ratio: float = 0.6
     """Occluded when a detection box's area, relative to the expected box's, falls below this fraction of the
     track's usual ratio (its 75th percentile): the box was cut short by an occluder."""
-    min_gap_for_occlusion: int = 2
-    """Gaps at least this long are occlusions; a shorter gap with no other evidence is a missed detection."""
+    min_gap_for_occlusion: int = 3
+    """Gaps at least this long are occlusions; a shorter gap with no other evidence is a missed detection (the
+    generated detector misses 3 % of visible boxes at random; 2 -> 3 removed 9 false flags on seq0)."""
     gap_min_inside: float = 0.6
     """A gap frame is occlusion evidence only when at least this fraction of the expected box is inside the image
     (AU-AIR-style detectors drop vehicles that are mostly outside the frame: that is not an occlusion) ..."""
     gap_min_box_px: float = 15.0
     """... and the interpolated box is at least this many pixels on its short side (the detector's limit, 12 px,
     plus a margin for the interpolation's error)."""
-    use_cut: bool = True
-    """Use the cut-box evidence."""
+    use_cut: bool = False
+    """Use the cut-box evidence (a box much smaller than the track's usual, with no structure needed): off, the
+    refitted depth test covers cut boxes (seq0 occlusion F1 0.83 -> 0.90 with the refit and without the cut rule)."""
     use_overlap: bool = False
     """Use overlapping nearer boxes as evidence (off: the truth's rule does not count vehicle-on-vehicle occlusion)."""
 
@@ -186,7 +204,7 @@ class Cameras:
         return np.r_[lo, hi - lo], float(zc[0])
 
 
-def link(frames_n: int, cams: Cameras, det: dict, cfg: Config) -> list[list[int]]:
+def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, colour: np.ndarray | None = None) -> list[list[int]]:
     """Detection ids per track, in frame order."""
     by_frame: dict[int, list[int]] = {}
     for i, f in enumerate(det["frame"]):
@@ -207,7 +225,11 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config) -> list[list[int]
             pred = np.array([t["pos"] + t["vel"] * (f - t["last"]) for t in live])
             D = np.linalg.norm(pred[:, None, :] - xy[ids][None, :, :], axis=2)
             gate = np.array([cfg.gate_m + cfg.gate_growth_m * (f - t["last"] - 1) for t in live])
-            cost = np.where(D <= gate[:, None], D, 1e6)
+            ok = D <= gate[:, None]
+            if colour is not None:
+                dc = np.linalg.norm(np.array([t["col"] for t in live])[:, None, :] - colour[ids][None, :, :], axis=2)
+                ok &= dc <= cfg.link_max_colour
+            cost = np.where(ok, D, 1e6)
             r, c = linear_sum_assignment(cost)
             used = set()
             for a, b in zip(r, c):
@@ -218,11 +240,14 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config) -> list[list[int]
                 v = (xy[i] - t["pos"]) / dt
                 t["vel"] = v if len(t["ids"]) == 1 else (1 - cfg.velocity_smoothing) * t["vel"] + cfg.velocity_smoothing * v
                 t["pos"], t["last"] = xy[i], f
+                if colour is not None:
+                    t["col"] = 0.7 * t["col"] + 0.3 * colour[i]
                 t["ids"].append(i)
                 used.add(i)
             ids = [i for i in ids if i not in used]
         for i in ids:
-            tracks.append({"ids": [i], "pos": xy[i], "vel": np.zeros(2), "last": f, "alive": True})
+            tracks.append({"ids": [i], "pos": xy[i], "vel": np.zeros(2), "last": f, "alive": True,
+                           "col": None if colour is None else colour[i]})
         for t in tracks:
             if t["alive"] and f - t["last"] > cfg.link_max_gap_frames:
                 t["alive"] = False
@@ -349,10 +374,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         info(f"  imported {report['moving_tracks']} tracks ({report['occluded_tracks']} occluded at some point), "
              f"{report['rows']} rows from {m.source.tracks}")
         return layout.tracks
-    groups = link(n, cams, det, cfg)
-    xy = det["_xy"]
     _, image_dir = mf.input_paths(m, layout)
     colour = box_colours(frames, det, image_dir)
+    groups = link(n, cams, det, cfg, colour)
+    xy = det["_xy"]
     n_before = len(groups)
     def plausible(p1, p0, f1, f0, c):
         n_vis = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
@@ -384,7 +409,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         allf = np.arange(fr[0], fr[-1] + 1)
         sm = np.column_stack([_moving_median(fr, P[:, k], 2) for k in range(2)])
         path = np.column_stack([np.interp(allf, fr, sm[:, k]) for k in range(2)])
-        vel = np.gradient(path, axis=0)
+        h = cfg.heading_half_window
+        ahead = np.vstack([path[h:], np.repeat(path[-1:], h, 0)])
+        behind = np.vstack([np.repeat(path[:1], h, 0), path[:-h] if h else path])
+        vel = (ahead - behind) / max(2 * h, 1)  # heading from the motion over 2 h frames (robust at cut boxes)
         yaw = np.arctan2(vel[:, 1], vel[:, 0])
         yaw = _hold(yaw, np.linalg.norm(vel, axis=1) > 0.05)
         dims = CLASS_DIMS.get(c, CLASS_DIMS[1])
@@ -408,6 +436,13 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         ratio = {f: boxes[i][2] * boxes[i][3] / max(_clip(exp[f][0], W, H)[2] * _clip(exp[f][0], W, H)[3], 1e-6)
                  for f, i in det_at.items() if f in exp}
         usual = float(np.percentile(list(ratio.values()), 75)) if ratio else 1.0
+        # hidden fraction per frame (structure in front of the cuboid), smoothed over a few frames: occlusion by
+        # static structure comes and goes gradually, a one-frame blip is the refit's noise
+        hidden = np.array([occluded_fraction(depth, cams, int(f), path[k], yaw[k], dims, cfg,
+                                             boxes[det_at[int(f)]] if int(f) in det_at else None)
+                           if cams.ok[int(f)] else np.nan for k, f in enumerate(allf)])
+        if cfg.depth_smooth_frames > 1:
+            hidden = _moving_median(allf, hidden, cfg.depth_smooth_frames // 2)
         for k, f in enumerate(allf):
             f = int(f)
             if not cams.ok[f]:
@@ -426,7 +461,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 b = _interp_box(f, fr, boxes[ids], exp_box, cams, path, yaw, dims, allf, W, H)
                 if gap_len[k] >= cfg.min_gap_for_occlusion and _detectable(exp_box, b, cfg, W, H):
                     ev.append("gap")
-            if _depth_occluded(depth, cams, f, path[k], yaw[k], dims, cfg, W, H):
+            if hidden[k] >= cfg.depth_min_fraction:
                 ev.append("depth")
             if b[2] <= 0.5 or b[3] <= 0.5:
                 continue
@@ -459,7 +494,14 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
 
 def _moving_median(t: np.ndarray, v: np.ndarray, half: int) -> np.ndarray:
-    return np.array([np.median(v[max(0, i - half): i + half + 1]) for i in range(len(v))])
+    """Running median over index windows of 2 half + 1 (NaN entries ignored; NaN where a window has none)."""
+    out = np.full(len(v), np.nan)
+    for i in range(len(v)):
+        w = v[max(0, i - half): i + half + 1]
+        w = w[np.isfinite(w)]
+        if len(w):
+            out[i] = np.median(w)
+    return out
 
 
 def _hold(yaw: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -498,30 +540,110 @@ def _interp_box(f, fr, bx, exp_box, cams, path, yaw, dims, allf, W, H):
     return _clip(np.array([cx - w / 2, cy - h / 2, w, h]), W, H)
 
 
-def _depth_occluded(depth: DepthMaps, cams: "Cameras", f, xy, yaw, dims, cfg: Config, W, H) -> bool:
-    """z-test of points on the object's cuboid (roof grid and the sides at mid-height) against the depth map:
-    occluded when at least depth_min_fraction of the points inside the image lie behind scene structure."""
-    L, Wd, Hh = dims
-    a = np.linspace(-0.4, 0.4, 5) * L
-    b = np.linspace(-0.35, 0.35, 3) * Wd
-    A, B = np.meshgrid(a, b)
-    pts = [np.column_stack([A.ravel(), B.ravel(), np.full(A.size, Hh)])]
-    for side in (-0.5, 0.5):
-        pts.append(np.column_stack([a, np.full(5, side * Wd), np.full(5, Hh / 2)]))
-        pts.append(np.column_stack([np.full(3, side * L), b, np.full(3, Hh / 2)]))
-    P = np.vstack(pts)
+def _depth_occluded(depth: DepthMaps, cams: "Cameras", f, xy, yaw, dims, cfg: Config, W, H, det_box=None) -> bool:
+    return occluded_fraction(depth, cams, f, xy, yaw, dims, cfg, det_box) >= cfg.depth_min_fraction
+
+
+def _structure_depth(depth: DepthMaps, f: int) -> tuple[np.ndarray, int]:
+    """The frame's grid of structure z-depth (inf where the first hit is ground or unknown), and its stride."""
+    cache = depth.__dict__.setdefault("_structure_cache", {})
+    if f not in cache:
+        g = depth.grid(f)
+        if len(cache) >= 8:
+            cache.pop(next(iter(cache)))
+        cache[f] = (np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32), g["stride"])
+    return cache[f]
+
+
+def _cuboid_depth(cams: "Cameras", f: int, centres: np.ndarray, yaw: float, dims, uv: np.ndarray) -> np.ndarray:
+    """z-depth at which each pixel's ray enters the cuboid (one row per centre; inf where it misses): the body of
+    a vehicle of the class's size, from 0.25 m above the ground to its height (slab test)."""
+    K, R, t = cams.K[f], cams.R[f], cams.t[f]
+    d = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))]) @ R
     c, s = np.cos(yaw), np.sin(yaw)
-    X = np.column_stack([xy[0] + c * P[:, 0] - s * P[:, 1], xy[1] + s * P[:, 0] + c * P[:, 1], P[:, 2]])
-    uv, z = project(cams.K[f], cams.R[f], cams.t[f], X)
-    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < W) & (uv[:, 1] < H)
-    if inside.sum() < 4:
-        return False
+    Rz = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # ground -> object axes
+    d = d @ Rz.T
+    L, Wd, Hh = dims
+    lo, hi = np.array([-L / 2, -Wd / 2, 0.25]), np.array([L / 2, Wd / 2, Hh])
+    d = np.where(np.abs(d) < 1e-12, 1e-12, d)
+    C = -R.T @ t
+    P = np.atleast_2d(centres)
+    o = (C[None, :] - np.column_stack([P, np.zeros(len(P))])) @ Rz.T  # camera centre in each object's axes
+    inv = 1.0 / d
+    t1 = (lo[None, None, :] - o[:, None, :]) * inv[None]
+    t2 = (hi[None, None, :] - o[:, None, :]) * inv[None]
+    tn = np.minimum(t1, t2).max(axis=2)
+    tf = np.maximum(t1, t2).min(axis=2)
+    return np.where((tn <= tf) & (tf > 0), tn, np.inf)  # rays have camera z = 1: t is z-depth
+
+
+def occluded_fraction(depth: DepthMaps, cams: "Cameras", f: int, xy, yaw: float, dims, cfg: Config,
+                      det_box=None) -> float:
+    """Fraction of the object's pixels inside the image that scene structure hides (the truth's visible fraction,
+    estimated): its cuboid is ray-cast through the depth grid's cells and compared with the structure's depth.
+
+    With a detection box and structure nearby, the object is first moved (along its heading by up to half its
+    length, then across it by a third of its width) to where the box of its visible pixels best matches the detection:
+    a box cut by a tree is centred on the visible part, which would otherwise pull the cuboid out from behind it.
+    """
     try:
-        d = depth.at(f, uv[inside])
+        near, s = _structure_depth(depth, f)
     except KeyError:
-        return False
-    occ = np.isfinite(d) & (d < z[inside] - cfg.depth_margin_m)
-    return bool(occ.mean() >= cfg.depth_min_fraction)
+        return 0.0
+    gh, gw = near.shape
+    xy = np.asarray(xy, float)
+    box, zc = cams.box_of(f, xy, yaw, dims)
+    lo, hi = box[:2], box[:2] + box[2:]
+    if det_box is not None:
+        pad = max(cfg.depth_fit_near_px, 0.5 * float(box[2:].max()))  # the candidates' boxes stay inside
+        lo = np.minimum(lo, det_box[:2]) - pad
+        hi = np.maximum(hi, det_box[:2] + det_box[2:]) + pad
+    c0, r0 = max(int(lo[0] // s), 0), max(int(lo[1] // s), 0)
+    c1, r1 = min(int(hi[0] // s) + 1, gw), min(int(hi[1] // s) + 1, gh)
+    if c1 <= c0 or r1 <= r0 or zc <= 0:
+        return 0.0
+    step = max(1, int(np.ceil(np.sqrt((c1 - c0) * (r1 - r0) / 12000))))  # at most ~12000 rays per candidate
+    region = near[r0:r1:step, c0:c1:step]
+    if not np.any(region < zc - cfg.depth_margin_m):
+        return 0.0  # no structure in front anywhere near
+    cc, rr = np.meshgrid(np.arange(c0, c1, step), np.arange(r0, r1, step))
+    uv = np.column_stack([cc.ravel() * s + s / 2, rr.ravel() * s + s / 2])
+    sd = region.ravel()
+    target = None if det_box is None else np.r_[det_box[:2], det_box[:2] + det_box[2:]]
+
+    def score(centres):
+        """(error of the visible pixels' box against the detection, hidden fraction) per centre."""
+        out = []
+        for z in _cuboid_depth(cams, f, np.array(centres), yaw, dims, uv):
+            hit = np.isfinite(z)
+            seen = hit & ~(sd < z - cfg.depth_margin_m)
+            if not seen.any():
+                out.append((np.inf, 1.0 if hit.any() else 0.0))
+                continue
+            frac = 1.0 - seen.sum() / hit.sum()
+            if target is None:
+                out.append((0.0, float(frac)))
+                continue
+            u = uv[seen]
+            vb = np.r_[u.min(0) - step * s / 2, u.max(0) + step * s / 2]
+            out.append((float(np.abs(vb - target).sum()), float(frac)))
+        return out
+
+    if det_box is None:
+        return score([xy])[0][1]
+    # coarse to fine: along the heading first, then across it
+    L, Wd, _ = dims
+    hd = np.array([np.cos(yaw), np.sin(yaw)])
+    lat = np.array([-hd[1], hd[0]])
+    along = [xy + a * hd for a in np.linspace(-0.5 * L, 0.5 * L, 11)]
+    sc = score(along)
+    k = int(np.argmin([e + 1e-3 * abs(i - 5) for i, (e, _) in enumerate(sc)]))  # ties: the unmoved position
+    best = sc[k]
+    across = [along[k] + b * lat for b in (-Wd / 3, Wd / 3)]
+    for e, frac in score(across):
+        if e < best[0] - 1e-6:
+            best = (e, frac)
+    return best[1] if np.isfinite(best[0]) else 0.0
 
 
 def _overlap_evidence(rows, per_frame, cams) -> None:

@@ -1,0 +1,58 @@
+"""The hidden-fraction estimate behind the tracks stage's depth evidence, on a hand-made scene.
+
+A nadir camera 50 m above a car (4.4 m long, along x); a wall of structure 10 m above the ground covers every
+pixel left of the principal point (ground x < 0), so exactly the car's half with x < 0 is hidden.
+"""
+
+import numpy as np
+import pytest
+
+from aatrack_build import tracks
+
+W, H, S = 960, 540, 2
+DIMS = (4.4, 1.8, 1.45)
+
+
+class _Depth:
+    """The part of DepthMaps the estimate reads: one frame's grid."""
+
+    def __init__(self, wall: bool):
+        gh, gw = H // S, W // S
+        structure = np.zeros((gh, gw), bool)
+        if wall:
+            structure[:, : gw // 2] = True
+        self._g = {"depth": np.full((gh, gw), 40.0, np.float32), "structure": structure,
+                   "valid": np.ones((gh, gw), bool), "stride": S}
+
+    def grid(self, f):
+        return self._g
+
+
+@pytest.fixture(scope="module")
+def cams():
+    # 180 degrees about x: camera z looks down; centre at (0, 0, 50)
+    poses = {"registered": [True], "qvec": [[0.0, 1.0, 0.0, 0.0]], "tvec": [[0.0, 0.0, 50.0]],
+             "fx": [500.0], "fy": [500.0], "cx": [W / 2], "cy": [H / 2]}
+    return tracks.Cameras(poses)
+
+
+def _frac(cams, wall, xy, det_box=None):
+    return tracks.occluded_fraction(_Depth(wall), cams, 0, np.array(xy), 0.0, DIMS, tracks.Config(), det_box)
+
+
+def test_half_hidden_car_reads_about_half(cams):
+    assert _frac(cams, False, (0.0, 0.0)) == 0.0
+    assert 0.4 < _frac(cams, True, (0.0, 0.0)) < 0.6
+    assert _frac(cams, True, (5.0, 0.0)) == 0.0  # clear of the wall
+    assert _frac(cams, True, (-5.0, 0.0)) == 1.0  # under it
+
+
+def test_a_box_cut_by_the_occluder_moves_the_car_back_behind_it(cams):
+    # The detector's box covers only the visible half (x from 0 to 2.2 m); a path through that box's centre
+    # puts the car at x = 1.1 m, where only a quarter of it would be hidden.
+    u0, u1 = W / 2, W / 2 + 500 * 2.2 / (50 - 1.45)
+    v0, v1 = H / 2 - 500 * 0.9 / (50 - 1.45), H / 2 + 500 * 0.9 / (50 - 1.45)
+    box = np.array([u0, v0, u1 - u0, v1 - v0])
+    naive = _frac(cams, True, (1.1, 0.0))
+    assert 0.15 < naive < 0.35
+    assert 0.4 < _frac(cams, True, (1.1, 0.0), det_box=box) < 0.6
