@@ -62,3 +62,18 @@ def vot_lt(objects: list[tuple], n_thresholds: int = 100) -> dict:
     k = int(np.argmax(F))
     return {"F": float(F[k]), "precision": float(Pr[k]), "recall": float(Re[k]), "threshold": float(taus[k]),
             "curve": {"tau": taus.tolist(), "precision": Pr.tolist(), "recall": Re.tolist(), "F": F.tolist()}}
+
+
+def start_index(obj: dict, size: tuple[int, int], margin: float = 2.0) -> int:
+    """Where a tracker starts on an object: its first frame with the whole object in view — not occluded and its box
+    clear of the image border. A track built from detections often begins as a car comes out from behind a tree
+    or enters through the border; a template learned there is mostly tree or road and the tracker follows that."""
+    W, H = size
+    b = obj["boxes"]
+    clear = ~obj["occluded"] & (b[:, 0] > margin) & (b[:, 1] > margin) & (b[:, 0] + b[:, 2] < W - margin) \
+        & (b[:, 1] + b[:, 3] < H - margin)
+    for ok in (clear, ~obj["occluded"]):
+        idx = np.flatnonzero(ok[:-1])  # at least one frame left to track
+        if len(idx):
+            return int(idx[0])
+    return 0

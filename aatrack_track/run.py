@@ -16,7 +16,7 @@ from aatrack_core.fsutil import atomic_write_text
 from aatrack_core.ui import progress
 
 from .appearance import APPEARANCE
-from .evaluate import curves, f_max, vot_lt
+from .evaluate import curves, f_max, start_index, vot_lt
 from .filters import VARIANTS
 from .sequence import Sequence
 
@@ -48,21 +48,6 @@ def _sequence(name: str, root: str) -> Sequence:
     if key not in _SEQ:
         _SEQ[key] = Sequence(mf.load(name), Path(root))
     return _SEQ[key]
-
-
-def start_index(obj: dict, size: tuple[int, int], margin: float = 2.0) -> int:
-    """Where a tracker starts on an object: its first frame with the whole object in view — not occluded and its box
-    clear of the image border. A track built from detections often begins as a car comes out from behind a tree
-    or enters through the border; a template learned there is mostly tree or road and the tracker follows that."""
-    W, H = size
-    b = obj["boxes"]
-    clear = ~obj["occluded"] & (b[:, 0] > margin) & (b[:, 1] > margin) & (b[:, 0] + b[:, 2] < W - margin) \
-        & (b[:, 1] + b[:, 3] < H - margin)
-    for ok in (clear, ~obj["occluded"]):
-        idx = np.flatnonzero(ok[:-1])  # at least one frame left to track
-        if len(idx):
-            return int(idx[0])
-    return 0
 
 
 def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: int, keep_debug: bool = False) -> dict:

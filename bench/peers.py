@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from aatrack_track.evaluate import f_max  # noqa: E402  (numpy only)
+from aatrack_track.evaluate import f_max, start_index  # noqa: E402  (numpy only)
 
 
 def main(seqs: list[str]) -> dict:
@@ -27,7 +27,8 @@ def main(seqs: list[str]) -> dict:
     for name in seqs:
         d = ROOT / "build" / name
         tr = pq.read_table(d / "tracks.parquet").to_pydict()
-        frames = pq.read_table(d / "frames.parquet").to_pydict()["image_name"]
+        ft = pq.read_table(d / "frames.parquet").to_pydict()
+        frames, size = ft["image_name"], (ft["width"][0], ft["height"][0])
         images = d / "source" / "images"
         cache: dict[int, np.ndarray] = {}
         for peer, make in (("csrt", cv2.TrackerCSRT_create), ("kcf", cv2.TrackerKCF_create)):
@@ -36,9 +37,10 @@ def main(seqs: list[str]) -> dict:
                 idx = [i for i, t in enumerate(tr["track_id"]) if t == tid]
                 if len(idx) < 10:
                     continue
-                fr = [tr["frame"][i] for i in idx]
                 boxes = np.array([[tr[k][i] for k in ("x", "y", "w", "h")] for i in idx], float)
-                present = ~np.array([tr["occluded"][i] for i in idx])
+                occluded = np.array([tr["occluded"][i] for i in idx])
+                k0 = start_index({"boxes": boxes, "occluded": occluded}, size)  # where `aatrack track` starts too
+                fr, boxes, present = [tr["frame"][i] for i in idx][k0:], boxes[k0:], ~occluded[k0:]
                 for f in fr:
                     if f not in cache:
                         cache[f] = cv2.imread(str(images / frames[f]))
@@ -47,7 +49,7 @@ def main(seqs: list[str]) -> dict:
                 pred, conf = [], []
                 for f in fr[1:]:
                     t0 = time.perf_counter()
-                    ok, b = t.update(cache[f])
+                    ok, b = t.update(cache[f])  # decode excluded: frames are decoded once, above
                     secs += time.perf_counter() - t0
                     steps += 1
                     pred.append(b if ok else (0, 0, 0, 0))

@@ -56,7 +56,7 @@ def test_results_table_written(tiny_build, tmp_path):
 def test_tracker_starts_where_the_whole_object_is_in_view():
     import numpy as np
 
-    from aatrack_track.run import start_index
+    from aatrack_track.evaluate import start_index
 
     boxes = np.array([[0, 50, 30, 20], [5, 50, 30, 20], [10, 50, 30, 20], [20, 50, 30, 20], [30, 50, 30, 20]], float)
     occluded = np.array([False, True, True, False, False])
