@@ -11,9 +11,11 @@ override the model's own maximum with their estimate.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
+from scipy import fft as sfft
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,15 @@ class ScoreMap:
         return np.where(ok, v, 0.0)
 
 
+@lru_cache(maxsize=8)
+def _cell_index(h: int, w: int, cell: int) -> np.ndarray:
+    """Flat index of each pixel's cell (row-major over the n x n cells of the square patch)."""
+    n = h // cell
+    rows = np.minimum(np.arange(h) // cell, n - 1)
+    cols = np.minimum(np.arange(w) // cell, n - 1)
+    return (rows[:, None] * n + cols[None, :]).ravel()
+
+
 def features(patch: np.ndarray, cell: int = 4, bins: int = 9) -> np.ndarray:
     """(C, n/cell, n/cell) float32: HOG-like histograms of unsigned gradient orientation (bins channels,
     magnitude-weighted, pooled over cell x cell pixels), grey level and CIELAB colour; zero-mean per channel."""
@@ -97,20 +108,31 @@ def features(patch: np.ndarray, cell: int = 4, bins: int = 9) -> np.ndarray:
     grey = cv2.cvtColor(p, cv2.COLOR_BGR2GRAY)
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
-    mag = np.sqrt(gx * gx + gy * gy)
-    ang = (np.arctan2(gy, gx) % np.pi) / np.pi * bins
-    lo = np.floor(ang).astype(int) % bins
-    frac = ang - np.floor(ang)
+    mag, ang = cv2.cartToPolar(gx, gy)  # angle in [0, 2 pi), to about 0.3 degrees
+    a = ang.ravel() * np.float32(bins / np.pi)  # [0, 2 bins): fold to unsigned orientation
+    np.subtract(a, bins, out=a, where=a >= bins)
+    lo = np.minimum(a.astype(np.intp), bins - 1)  # truncation is floor here (a >= 0)
+    frac = a - lo
     n = patch.shape[0] // cell
-    hog = np.zeros((bins, patch.shape[0], patch.shape[1]), np.float32)
-    for b in range(bins):
-        hog[b] = mag * ((lo == b) * (1 - frac) + (((lo + 1) % bins) == b) * frac)
-    pooled = [cv2.resize(h, (n, n), interpolation=cv2.INTER_AREA) for h in hog]
+    nn = n * n
+    # pool the magnitude into (bin, cell row, cell col), split linearly between the two nearest bins
+    c_idx = _cell_index(patch.shape[0], patch.shape[1], cell)
+    i_lo = lo * nn + c_idx
+    i_hi = np.where(lo == bins - 1, c_idx, i_lo + nn)
+    m = mag.ravel()
+    w_hi = m * frac
+    hog = np.bincount(i_lo, m - w_hi, bins * nn) + np.bincount(i_hi, w_hi, bins * nn)
+    pooled = (hog.reshape(bins, n, n) / (cell * cell)).astype(np.float32)
     norm = np.sqrt(np.sum(np.square(pooled), axis=0)) + 0.05
-    lab = cv2.resize(cv2.cvtColor(p, cv2.COLOR_BGR2Lab), (n, n), interpolation=cv2.INTER_AREA)
+    lab = cv2.cvtColor(cv2.resize(p, (n, n), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2Lab)  # colour of the cell
     f = np.stack([h / norm for h in pooled] + [cv2.resize(grey, (n, n), interpolation=cv2.INTER_AREA) * 2,
                                                lab[..., 1] / 30.0, lab[..., 2] / 30.0])
     return f - f.mean(axis=(1, 2), keepdims=True)
+
+
+def _rfft2(x: np.ndarray) -> np.ndarray:
+    """Real 2-D FFT over the last two axes in single precision (the filter only ever needs real responses)."""
+    return sfft.rfft2(np.asarray(x, np.float32), axes=(-2, -1))
 
 
 def _subcell(row: np.ndarray, k: int) -> float:
@@ -143,7 +165,7 @@ class DCF:
                               borderMode=cv2.BORDER_REPLICATE)
 
     def _feat(self, image, centre, side):
-        return np.fft.fft2(self._feature_map(self._patch(image, centre, side)) * self.window)
+        return _rfft2(self._feature_map(self._patch(image, centre, side)) * self.window)
 
     def _feature_map(self, patch):
         return features(patch)
@@ -157,7 +179,7 @@ class DCF:
         sig = self.p.sigma_factor * n / self.p.search_scale
         yy, xx = np.mgrid[0:n, 0:n] - n // 2
         g = np.exp(-0.5 * (xx ** 2 + yy ** 2) / sig ** 2)
-        self.Y = np.fft.fft2(np.fft.ifftshift(g))
+        self.Y = _rfft2(np.fft.ifftshift(g).astype(np.float32))
         X = self._feat(image, self.centre, side)
         self.A = self.Y[None] * np.conj(X)
         self.B = (X * np.conj(X)).real.sum(0) + self.p.lam
@@ -166,8 +188,8 @@ class DCF:
             c = (self.p.size / 2 - 0.5, self.p.size / 2 - 0.5)
             for a in self.p.init_rotations:
                 M = cv2.getRotationMatrix2D(c, a, 1.0)
-                Xr = np.fft.fft2(self._feature_map(cv2.warpAffine(patch, M, patch.shape[1::-1],
-                                                                  borderMode=cv2.BORDER_REPLICATE)) * self.window)
+                Xr = _rfft2(self._feature_map(cv2.warpAffine(patch, M, patch.shape[1::-1],
+                                                             borderMode=cv2.BORDER_REPLICATE)) * self.window)
                 self.A += self.Y[None] * np.conj(Xr)
                 self.B += (Xr * np.conj(Xr)).real.sum(0) + self.p.lam
             k = 1 + len(self.p.init_rotations)
@@ -178,7 +200,7 @@ class DCF:
         self.peak0 = float(s.max()) or 1.0
 
     def _respond(self, X):
-        R = np.fft.ifft2((self.A * X).sum(0) / self.B).real
+        R = sfft.irfft2((self.A * X).sum(0) / self.B, s=(self.n, self.n), axes=(-2, -1))
         return np.fft.fftshift(R) / self.peak0
 
     def score(self, image: np.ndarray, centre=None, size=None) -> ScoreMap:

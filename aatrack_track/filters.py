@@ -73,7 +73,9 @@ def stratified_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def clusters(uv: np.ndarray, w: np.ndarray, radius: float, max_clusters: int = 6) -> list[np.ndarray]:
     """Greedy weighted clustering in image space: seeds by weight, members within radius."""
-    left = np.ones(len(uv), bool)
+    left = np.isfinite(uv).all(axis=1)  # a particle that projects nowhere belongs to no cluster
+    if not left.any():
+        return [np.arange(len(uv))]
     out = []
     order = np.argsort(-w)
     for _ in range(max_clusters):
@@ -157,8 +159,8 @@ class PF2D:
             self.X = self.X[j]
             self.w = np.full(n, 1.0 / n)
         cl = clusters(self.X[:, :2], self.w, p.cluster_radius_frac * sz)
-        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - self.est))
-        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
+        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c] + 1e-300) - self.est))
+        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best] + 1e-300)
         self.size = sm.box[2:]
         conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
         self.m.update(img, self.est, self.size, conf)
@@ -186,8 +188,14 @@ class PF3D:
         self.est = self.s_prev
 
     def _search_ground(self, f, centre_uv, sm_half, k):
+        """k ground points under pixels drawn uniformly over the search area; a pixel whose ray misses the plane
+        (above the horizon) gets the search centre's point."""
         uv = centre_uv + self.rng.uniform(-sm_half, sm_half, (k, 2))
-        return self.seq.to_ground(f, uv, self.hz)
+        G = self.seq.to_ground(f, uv, self.hz)
+        bad = ~np.isfinite(G).all(axis=1)
+        if bad.any():
+            G[bad] = self.seq.to_ground(f, centre_uv, self.hz)[0]
+        return G
 
     def step(self, f):
         p, rng = self.p, self.rng
@@ -209,11 +217,19 @@ class PF3D:
             self.est = s0
             return self._output(f, sm, s0, False)
         # predict: constant velocity, noise on the two ground axes, nothing along the normal
+        before = self.X.copy()
         self.X[:, :2] += self.X[:, 2:] + rng.normal(0, p.pos_noise_m, (n, 2))
         self.X[:, 2:] += rng.normal(0, p.vel_noise_m, (n, 2))
-        uv, z = self.seq.project(f, self.X[:, :2], self.hz)
         pred = np.average(self.X[:, :2], axis=0, weights=self.w)
         puv, pz = self.seq.project(f, pred, self.hz)
+        W, H = self.seq.size
+        if not (pz[0] > 1.0 and -0.5 * W < puv[0, 0] < 1.5 * W and -0.5 * H < puv[0, 1] < 1.5 * H):
+            # a prediction carried far out of view (a long occlusion): hold the particles where they were
+            self.X = before
+            self.X[:, 2:] = 0.0
+            pred = np.average(self.X[:, :2], axis=0, weights=self.w)
+            puv, pz = self.seq.project(f, pred, self.hz)
+        uv, z = self.seq.project(f, self.X[:, :2], self.hz)
         size = self.size_z / max(pz[0], 1e-3)
         sm = self.m.score(img, puv[0], size)
         # depth-based occlusion test on the cluster nearest the previous estimate
@@ -222,8 +238,8 @@ class PF3D:
         sz = float(np.sqrt(size.prod()))
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
         euv, _ = self.seq.project(f, self.est, self.hz)
-        near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c]) - euv[0]))
-        occ_frac = float(np.average(occ_p[near], weights=self.w[near]))
+        near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c] + 1e-300) - euv[0]))
+        occ_frac = float(np.average(occ_p[near], weights=self.w[near] + 1e-300))
         is_flat = flat(sm, p.flat_peak, p.flat_spread)
         if self.occluded:
             near_score = float(sm.at(puv)[0])
@@ -249,8 +265,8 @@ class PF3D:
             self.w = np.full(n, 1.0 / n)
             uv = uv[j]
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
-        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - pred))
-        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
+        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c] + 1e-300) - pred))
+        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best] + 1e-300)
         return self._output(f, sm, self.est, False, particles=uv, clusters=cluster_summary(uv, self.w, cl))
 
     def _output(self, f, sm: ScoreMap, xy, occluded, particles=None, clusters=None):

@@ -30,7 +30,8 @@ class Sequence:
         self.R = [qvec_to_rotmat(q) if r else None for q, r in zip(poses["qvec"], poses["registered"])]
         self.t = [np.asarray(t) for t in poses["tvec"]]
         self.K = [intrinsics_matrix(*v) for v in zip(poses["fx"], poses["fy"], poses["cx"], poses["cy"])]
-        self.depth = DepthMaps(lay.depth, cache_frames=16)
+        # depth grids are decompressed once per process, like the frames (about 0.8 MB a frame)
+        self.depth = DepthMaps(lay.depth, cache_frames=len(self.frames["frame"]))
         _, self.image_dir = mf.input_paths(manifest, lay)
         self.size = (self.frames["width"][0], self.frames["height"][0])
         self._cache: dict[int, np.ndarray] = {}

@@ -207,8 +207,9 @@ def depth_bake() -> dict:
 
 @bench
 def tracker_speed() -> dict:
-    """Tracker steps per second per variant and appearance model on BENCH_SEQ (frames decoded beforehand, so decode
-    excluded; 'decode included' adds the measured JPEG decode time per frame), one process."""
+    """Tracker steps per second per variant and appearance model on BENCH_SEQ (frames and depth grids decoded
+    beforehand, so decode excluded; 'decode included' adds the measured JPEG and depth decode time per frame),
+    one process."""
     import cv2
     import numpy as np
 
@@ -223,9 +224,14 @@ def tracker_speed() -> dict:
     for f in frames:
         cv2.imread(str(seq.image_dir / seq.frames["image_name"][f]))
     decode = (time.perf_counter() - t0) / len(frames)
+    t0 = time.perf_counter()
+    for f in frames:
+        seq.depth.grid(f)
+    depth_decode = (time.perf_counter() - t0) / len(frames)
     for f in frames:
         seq.image(f)
-    out = {"decode_ms_per_frame": round(1000 * decode, 2)}
+    decode += depth_decode
+    out = {"decode_ms_per_frame": round(1000 * decode, 2), "of_which_depth_ms": round(1000 * depth_decode, 2)}
     for app in ("dcf", "deep"):
         for v in ("original", "2d", "3d"):
             n, t = 0, 0.0
