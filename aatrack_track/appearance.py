@@ -5,7 +5,9 @@ ATOM/DiMP): ``init(image, box)``; ``score(image, centre, size) -> ScoreMap``
 (a dense similarity map over a search area around ``centre``, its mapping from
 map cells to image pixels, the best box and a confidence); ``update(image,
 centre, size)`` learns at a position the caller chooses — the particle filters
-override the model's own maximum with their estimate.
+override the model's own maximum with their estimate. A model may declare the
+score-map peak it typically shows on its target (``params.typical_peak``); the
+particle filters' flat-score and reappearance thresholds are fractions of it.
 """
 
 from __future__ import annotations
@@ -43,6 +45,9 @@ class DCFParams:
     """Weight of the newly found scale."""
     init_rotations: tuple[float, ...] = (-30.0, -15.0, 15.0, 30.0)
     """Extra training samples at these in-plane rotations (degrees) of the first patch: targets turn."""
+    typical_peak: float = 0.63
+    """Median score-map peak while tracking (seq1, 10 objects, 3d variant): the particle filters set their
+    flat-score and reappearance thresholds as fractions of it."""
 
 
 @dataclass
@@ -246,6 +251,7 @@ class DeepDCFParams(DCFParams):
     """Resampled search patch in pixels; the feature map is size / 4 cells (block 2, stride 4)."""
     learning_rate: float = 0.015
     lam: float = 1e-1
+    typical_peak: float = 0.33
 
 
 class DeepDCF(DCF):

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aatrack_core.geometry import project
 from aatrack_core.vehicles import CLASS_DIMS
 
 from .appearance import ScoreMap
@@ -25,8 +26,9 @@ class PF2DParams:
     """Fraction of particles redistributed uniformly over the search area when visible."""
     neff_frac: float = 0.5
     """Resample when N_eff falls below this fraction of the particles."""
-    flat_peak: float = 0.3
-    """The score map is flat (target not found) when its peak is below this."""
+    flat_peak: float = 0.25
+    """The score map is flat (target not found) when its peak is below this fraction of the appearance model's
+    typical peak (its ``typical_peak``: score maps are calibrated differently per model)."""
     cluster_radius_frac: float = 0.6
     """Particles within this fraction of the target size of a cluster seed belong to it."""
     likelihood_sigma_frac: float = 0.1
@@ -51,16 +53,25 @@ class PF3DParams:
     """A particle is occluded when the depth map is this much nearer than the particle."""
     occluded_fraction: float = 0.5
     """The object is occluded when at least this fraction of its cluster's particles are occluded (50 % rule)."""
-    flat_peak: float = 0.3
-    """Flat-score rule: peak below this means no target in view."""
+    flat_peak: float = 0.25
+    """Flat-score rule: a peak below this fraction of the appearance model's typical peak means no target in view.
+    Measured (one run, seq0 / seq1): as an absolute 0.3 it declared the deep model's target hidden in 49 % of the
+    frames (its median peak is 0.33) and 3d scored 0.366 / 0.414; relative 0.25 / 0.5 (this and reappear_score):
+    deep 0.450 / 0.495, dcf 0.383 / 0.475 -> 0.404 / 0.476."""
     flat_spread: float = 0.25
     """Flat-score rule: more than this fraction of the map above half its peak means a widely spread score."""
-    reappear_score: float = 0.45
-    """Score needed near the expected position to accept the object as visible again."""
+    reappear_score: float = 0.5
+    """Score needed near the expected position to accept the object as visible again (fraction of the model's
+    typical peak)."""
     cluster_radius_frac: float = 0.6
     likelihood_sigma_frac: float = 0.1
     likelihood_power: float = 8.0
     confidence_radius_frac: float = 0.25
+    box_from_cuboid: bool = True
+    """Report the box of the object's cuboid (its class's size) at the estimate, turned to its heading on the
+    ground, instead of a box of the first frame's shape: cars turn at the ring and their boxes change shape."""
+    heading_min_speed_m: float = 0.2
+    """The heading follows the particles' mean velocity when it exceeds this (metres per frame); held otherwise."""
 
 
 def stratified_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -94,6 +105,11 @@ def clusters(uv: np.ndarray, w: np.ndarray, radius: float, max_clusters: int = 6
 def cluster_summary(uv: np.ndarray, w: np.ndarray, cl: list[np.ndarray]) -> list[tuple[np.ndarray, float]]:
     """(weighted centre in pixels, total weight) of each cluster, for pictures and videos."""
     return [(np.average(uv[c], axis=0, weights=w[c] + 1e-12), float(w[c].sum())) for c in cl if len(c)]
+
+
+def typical_peak(model) -> float:
+    """The score-map peak an appearance model typically shows on its target (1 when it does not say)."""
+    return float(getattr(getattr(model, "p", None), "typical_peak", 1.0))
 
 
 def flat(sm: ScoreMap, peak: float, spread: float) -> bool:
@@ -142,7 +158,7 @@ class PF2D:
         self.X[:, 2:] += rng.normal(0, p.vel_noise_frac * sz, (n, 2))
         pred = np.average(self.X[:, :2], axis=0, weights=self.w)
         sm = self.m.score(img, pred, self.size)
-        if flat(sm, p.flat_peak, 1.0):  # target not visible: keep predicting
+        if flat(sm, p.flat_peak * typical_peak(self.m), 1.0):  # target not visible: keep predicting
             self.est = pred
             box = np.r_[pred - self.size / 2, self.size]
             return box, sm.confidence * 0.5, {"score": sm, "particles": self.X[:, :2], "occluded": True}
@@ -177,7 +193,10 @@ class PF3D:
 
     def init(self, f, box, class_id: int = 1):
         self.m.init(self.seq.image(f), box)
-        self.hz = CLASS_DIMS.get(class_id, CLASS_DIMS[1])[2] / 2
+        self.dims = CLASS_DIMS.get(class_id, CLASS_DIMS[1])
+        self.hz = self.dims[2] / 2
+        self.f0, self.box0 = f, np.asarray(box, float)
+        self.yaw, self.box_ratio = None, None
         c = np.array([box[0] + box[2] / 2, box[1] + box[3] / 2])
         self.s_prev = self.seq.to_ground(f, c, self.hz)[0]  # s_{-1}
         self.size = np.array(box[2:], float)
@@ -240,10 +259,11 @@ class PF3D:
         euv, _ = self.seq.project(f, self.est, self.hz)
         near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c] + 1e-300) - euv[0]))
         occ_frac = float(np.average(occ_p[near], weights=self.w[near] + 1e-300))
-        is_flat = flat(sm, p.flat_peak, p.flat_spread)
+        is_flat = flat(sm, p.flat_peak * typical_peak(self.m), p.flat_spread)
         if self.occluded:
             near_score = float(sm.at(puv)[0])
-            visible_again = occ_frac < p.occluded_fraction and max(near_score, sm.confidence) >= p.reappear_score
+            visible_again = occ_frac < p.occluded_fraction and \
+                max(near_score, sm.confidence) >= p.reappear_score * typical_peak(self.m)
             self.occluded = not visible_again
         else:
             self.occluded = occ_frac >= p.occluded_fraction or is_flat
@@ -280,8 +300,38 @@ class PF3D:
             self.m.update(self.seq.image(f), uv[0], size, conf)
         else:
             conf *= 0.5
-        return np.r_[uv[0] - size / 2, size], conf, {"score": sm, "particles": particles, "clusters": clusters or [],
-                                                     "occluded": occluded}
+        box_size = self._cuboid_size(f, xy) if self.p.box_from_cuboid else None
+        if box_size is None:
+            box_size = size
+        return np.r_[uv[0] - box_size / 2, box_size], conf, {"score": sm, "particles": particles,
+                                                             "clusters": clusters or [], "occluded": occluded}
+
+    def _cuboid_box(self, f, xy, yaw):
+        L, Wd, Hh = self.dims
+        c, s = np.cos(yaw), np.sin(yaw)
+        P = np.array([[xy[0] + c * a - s * b, xy[1] + s * a + c * b, z] for a in (-L / 2, L / 2)
+                      for b in (-Wd / 2, Wd / 2) for z in (0.0, Hh)])
+        uv, z = project(self.seq.K[f], self.seq.R[f], self.seq.t[f], P)
+        if not (z > 0.5).all():
+            return None
+        return uv.max(0) - uv.min(0)
+
+    def _cuboid_size(self, f, xy):
+        """Width and height of the cuboid's image box at xy, turned to the particles' heading and scaled by how
+        the first frame's box compared with it; None until a heading is known."""
+        if self.X is not None:
+            v = np.average(self.X[:, 2:], axis=0, weights=self.w + 1e-300)
+            if np.linalg.norm(v) > self.p.heading_min_speed_m:
+                self.yaw = float(np.arctan2(v[1], v[0]))
+        if self.yaw is None:
+            return None
+        if self.box_ratio is None:
+            b0 = self._cuboid_box(self.f0, self.s_prev, self.yaw)
+            if b0 is None:
+                return None
+            self.box_ratio = np.clip(self.box0[2:] / np.maximum(b0, 1e-3), 0.6, 1.6)
+        b = self._cuboid_box(f, xy, self.yaw)
+        return None if b is None else b * self.box_ratio
 
 
 VARIANTS = {"original": Original, "2d": PF2D, "3d": PF3D}
