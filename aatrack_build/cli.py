@@ -57,8 +57,17 @@ def build(
     if jobs > 1 and len(ms) > 1:
         _build_parallel(ms, until, force, jobs, root)
         return
-    for m in ms:
-        _pipeline(m, root).run(until=until, force=force)
+    failed = []
+    for m in ms:  # every sequence is built; the failures are listed at the end (as with --jobs)
+        try:
+            _pipeline(m, root).run(until=until, force=force)
+        except AatrackError as e:
+            if len(ms) == 1:
+                raise
+            console.print(f"[red]Error:[/] {e}", soft_wrap=True)
+            failed.append(m.name)
+    if failed:
+        raise StageError(f"build failed for {', '.join(failed)}; its error is printed above")
 
 
 def _build_parallel(ms: list[mf.Manifest], until, force, jobs: int, root) -> None:

@@ -9,8 +9,8 @@ track is hidden. Gaps are bridged with boxes interpolated along the ground
 path and projected back. Occlusion evidence per frame: a gap the object could
 have been seen in, or scene structure hiding at least a tenth of the object's
 pixels (its cuboid ray-cast against the depth map's structure, refitted to the
-detection box first); optionally a detection box cut short of the expected box
-or an overlapping nearer box.
+detection box first), or a detection box cut short of the expected box with
+structure next to it; optionally an overlapping nearer box.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class Config:
     depth_fit_near_px: float = 24.0
     """When structure lies within this many pixels of a detected object, its position is refitted first: the
     detection box is the box of the visible part, so its edges away from the occluder pin the object."""
-    cut_ratio: float = 0.6
+    cut_ratio: float = 0.7
     """Occluded when a detection box's area, relative to the expected box's, falls below this fraction of the
     track's usual ratio (its 75th percentile): the box was cut short by an occluder."""
     min_gap_for_occlusion: int = 3
@@ -93,9 +93,12 @@ class Config:
     gap_min_box_px: float = 15.0
     """... and the interpolated box is at least this many pixels on its short side (the detector's limit, 12 px,
     plus a margin for the interpolation's error)."""
-    use_cut: bool = False
-    """Use the cut-box evidence (a box much smaller than the track's usual, with no structure needed): off, the
-    refitted depth test covers cut boxes (seq0 occlusion F1 0.83 -> 0.90 with the refit and without the cut rule)."""
+    use_cut: bool = True
+    """Use the cut-box evidence. It catches occluders the depth maps lack (canopies with few reconstructed
+    points): with it, gated by cut_needs_structure, seq1 occlusion F1 0.775 -> 0.819 and seq0 0.900 -> 0.893;
+    ungated it flagged boxes merely shrunk by the projection's error (seq0 0.853 at cut_ratio 0.85)."""
+    cut_needs_structure: bool = True
+    """The cut-box evidence counts only with structure in front within depth_fit_near_px of the box."""
     use_overlap: bool = False
     """Use overlapping nearer boxes as evidence (off: the truth's rule does not count vehicle-on-vehicle occlusion)."""
 
@@ -454,7 +457,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 b = boxes[i]
                 src, did = "detected", int(i)
                 at_border = b[0] <= 2 or b[1] <= 2 or b[0] + b[2] >= W - 2 or b[1] + b[3] >= H - 2
-                if cfg.use_cut and not at_border and ratio[f] < cfg.cut_ratio * usual:
+                if cfg.use_cut and not at_border and ratio[f] < cfg.cut_ratio * usual and (
+                        not cfg.cut_needs_structure or _structure_near(depth, cams, f, b, exp[f][1], cfg)):
                     ev.append("cut")
             else:
                 src, did = "interpolated", -1
@@ -553,6 +557,18 @@ def _structure_depth(depth: DepthMaps, f: int) -> tuple[np.ndarray, int]:
             cache.pop(next(iter(cache)))
         cache[f] = (np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32), g["stride"])
     return cache[f]
+
+
+def _structure_near(depth: DepthMaps, cams: "Cameras", f: int, box: np.ndarray, z: float, cfg: Config) -> bool:
+    """Is there structure nearer than depth z (less the margin) within depth_fit_near_px of the box?"""
+    try:
+        near, s = _structure_depth(depth, f)
+    except KeyError:
+        return False
+    pad = cfg.depth_fit_near_px
+    c0, r0 = max(int((box[0] - pad) // s), 0), max(int((box[1] - pad) // s), 0)
+    c1, r1 = int((box[0] + box[2] + pad) // s) + 1, int((box[1] + box[3] + pad) // s) + 1
+    return bool(np.any(near[r0:r1, c0:c1] < z - cfg.depth_margin_m))
 
 
 def _cuboid_depth(cams: "Cameras", f: int, centres: np.ndarray, yaw: float, dims, uv: np.ndarray) -> np.ndarray:

@@ -238,3 +238,14 @@ def test_selection_by_video_and_frame_range(sample_copy):
     recs, cats, report = ingest.read(s["ann"], s["images"], m, ingest.Config())
     assert report["frames"] == len(recs) == len(s["data"]["annotations"]) == 10
     assert len(report["videos"]) == 1
+
+
+def test_a_failing_sequence_does_not_stop_the_next_one(tmp_path, cli):
+    man = tmp_path / "nowhere.toml"
+    man.write_text(f'name = "nowhere"\n[source]\nkind = "auair"\nannotations = "{tmp_path / "missing.json"}"\n'
+                   f'images = "{tmp_path}"\n')
+    code, err, _ = cli("build", man, "auair_sample", "--until", "ingest", "--root", tmp_path / "b")
+    assert code == 1
+    assert "missing.json" in err and "build failed for nowhere" in err
+    layout = Pipeline(mf.load("auair_sample"), tmp_path / "b").layout
+    assert layout.stamp("ingest").exists()  # built although the sequence before it failed
