@@ -95,10 +95,12 @@ class Config:
     plus a margin for the interpolation's error)."""
     use_cut: bool = True
     """Use the cut-box evidence. It catches occluders the depth maps lack (canopies with few reconstructed
-    points): with it, gated by cut_needs_structure, seq1 occlusion F1 0.775 -> 0.819 and seq0 0.900 -> 0.893;
+    points): with it, gated by cut_needs_structure, seq1 occlusion F1 0.775 -> 0.822 and seq0 0.900 -> 0.902;
     ungated it flagged boxes merely shrunk by the projection's error (seq0 0.853 at cut_ratio 0.85)."""
     cut_needs_structure: bool = True
-    """The cut-box evidence counts only with structure in front within depth_fit_near_px of the box."""
+    """The cut-box evidence counts only with structure in front within cut_near_px of the box."""
+    cut_near_px: float = 8.0
+    """(24 px: seq0 occlusion F1 0.893, seq1 0.819; 8 px: 0.902, 0.822; 0 px: 0.903, 0.814.)"""
     use_overlap: bool = False
     """Use overlapping nearer boxes as evidence (off: the truth's rule does not count vehicle-on-vehicle occlusion)."""
 
@@ -565,7 +567,7 @@ def _structure_near(depth: DepthMaps, cams: "Cameras", f: int, box: np.ndarray, 
         near, s = _structure_depth(depth, f)
     except KeyError:
         return False
-    pad = cfg.depth_fit_near_px
+    pad = cfg.cut_near_px
     c0, r0 = max(int((box[0] - pad) // s), 0), max(int((box[1] - pad) // s), 0)
     c1, r1 = int((box[0] + box[2] + pad) // s) + 1, int((box[1] + box[3] + pad) // s) + 1
     return bool(np.any(near[r0:r1, c0:c1] < z - cfg.depth_margin_m))
