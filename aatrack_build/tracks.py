@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ from aatrack_core import manifest as mf
 from aatrack_core import schema
 from aatrack_core.depth import DepthMaps
 from aatrack_core.fsutil import atomic_write_text
-from aatrack_core.geometry import intrinsics_matrix, pixel_to_plane, project, qvec_to_rotmat
+from aatrack_core.geometry import cuboid_corners, intrinsics_matrix, pixel_to_plane, project, qvec_to_rotmat
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info, progress
 from aatrack_core.vehicles import CLASS_DIMS
@@ -55,13 +56,13 @@ class Config:
     """... and at most this fraction of the gap's frames (plus one) would have shown the object in plain view:
     well inside the image, big enough to detect and not behind structure in the depth map."""
     link_max_gap_frames: int = 5
+    """Frame-to-frame linking bridges at most this many missing frames; longer gaps are left to stitching, which
+    checks that the object could have been hidden."""
     link_max_colour: float = 20.0
     """Frame-to-frame linking also needs the box's mean colour (CIELAB) within this of the track's running mean.
     Measured on seq0: consecutive boxes of one object differ by 1.2 (median) and 14 (99th percentile), boxes of
     two objects in the same or next frame by 40 (median); with this gate seq0 IDF1 0.938 -> 0.952 and moving
     recall 0.940 -> 0.955 (a track no longer jumps to a differently coloured car passing within the gate)."""
-    """Frame-to-frame linking bridges at most this many missing frames; longer gaps are left to stitching, which
-    checks that the object could have been hidden."""
     heading_half_window: int = 5
     """A vehicle's heading is the direction of its path's motion from this many frames before to as many after
     (1, the plain central difference, swung buses round at the image border: seq1 occlusion F1 0.756 -> 0.775)."""
@@ -100,7 +101,7 @@ class Config:
     cut_needs_structure: bool = True
     """The cut-box evidence counts only with structure in front within cut_near_px of the box."""
     cut_near_px: float = 8.0
-    """(24 px: seq0 occlusion F1 0.893, seq1 0.819; 8 px: 0.902, 0.822; 0 px: 0.903, 0.814.)"""
+    """Measured occlusion F1 seq0 / seq1: 24 px 0.893 / 0.819, 8 px 0.902 / 0.822, 0 px 0.903 / 0.814."""
     use_overlap: bool = False
     """Use overlapping nearer boxes as evidence (off: the truth's rule does not count vehicle-on-vehicle occlusion)."""
 
@@ -199,12 +200,8 @@ class Cameras:
 
     def box_of(self, f: int, xy: np.ndarray, yaw: float, dims) -> tuple[np.ndarray, float]:
         """Projected box (x, y, w, h) of a cuboid on the ground and the z-depth of its centre."""
-        L, W, H = dims
-        c, s = np.cos(yaw), np.sin(yaw)
-        P = np.array([[xy[0] + c * a - s * b, xy[1] + s * a + c * b, z] for a in (-L / 2, L / 2)
-                      for b in (-W / 2, W / 2) for z in (0.0, H)])
-        uv, z = project(self.K[f], self.R[f], self.t[f], P)
-        _, zc = project(self.K[f], self.R[f], self.t[f], np.array([[xy[0], xy[1], H / 2]]))
+        uv, _ = project(self.K[f], self.R[f], self.t[f], cuboid_corners(xy, yaw, dims))
+        _, zc = project(self.K[f], self.R[f], self.t[f], np.array([[xy[0], xy[1], dims[2] / 2]]))
         lo, hi = uv.min(0), uv.max(0)
         return np.r_[lo, hi - lo], float(zc[0])
 
@@ -304,7 +301,7 @@ def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls
             continue
         if not _detectable(box, _clip(box, W, H), cfg, W, H):
             continue  # out of view or too small to be detected: the gap is explained
-        if _depth_occluded(depth, cams, f, xy, yaw, dims, cfg, W, H):
+        if occluded_fraction(depth, cams, f, xy, yaw, dims, cfg) >= cfg.depth_min_fraction:
             continue  # behind structure: the gap is explained
         n += 1
     return n
@@ -414,9 +411,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         allf = np.arange(fr[0], fr[-1] + 1)
         sm = np.column_stack([_moving_median(fr, P[:, k], 2) for k in range(2)])
         path = np.column_stack([np.interp(allf, fr, sm[:, k]) for k in range(2)])
-        h = cfg.heading_half_window
-        ahead = np.vstack([path[h:], np.repeat(path[-1:], h, 0)])
-        behind = np.vstack([np.repeat(path[:1], h, 0), path[:-h] if h else path])
+        h, idx = cfg.heading_half_window, np.arange(len(path))
+        ahead, behind = path[np.minimum(idx + h, len(path) - 1)], path[np.maximum(idx - h, 0)]
         vel = (ahead - behind) / max(2 * h, 1)  # heading from the motion over 2 h frames (robust at cut boxes)
         yaw = np.arctan2(vel[:, 1], vel[:, 0])
         yaw = _hold(yaw, np.linalg.norm(vel, axis=1) > 0.05)
@@ -460,7 +456,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 src, did = "detected", int(i)
                 at_border = b[0] <= 2 or b[1] <= 2 or b[0] + b[2] >= W - 2 or b[1] + b[3] >= H - 2
                 if cfg.use_cut and not at_border and ratio[f] < cfg.cut_ratio * usual and (
-                        not cfg.cut_needs_structure or _structure_near(depth, cams, f, b, exp[f][1], cfg)):
+                        not cfg.cut_needs_structure or _structure_near(depth, f, b, exp[f][1], cfg)):
                     ev.append("cut")
             else:
                 src, did = "interpolated", -1
@@ -546,23 +542,15 @@ def _interp_box(f, fr, bx, exp_box, cams, path, yaw, dims, allf, W, H):
     return _clip(np.array([cx - w / 2, cy - h / 2, w, h]), W, H)
 
 
-def _depth_occluded(depth: DepthMaps, cams: "Cameras", f, xy, yaw, dims, cfg: Config, W, H, det_box=None) -> bool:
-    return occluded_fraction(depth, cams, f, xy, yaw, dims, cfg, det_box) >= cfg.depth_min_fraction
-
-
+@lru_cache(maxsize=8)
 def _structure_depth(depth: DepthMaps, f: int) -> tuple[np.ndarray, int]:
     """The frame's grid of structure z-depth (inf where the first hit is ground or unknown), and its stride."""
-    cache = depth.__dict__.setdefault("_structure_cache", {})
-    if f not in cache:
-        g = depth.grid(f)
-        if len(cache) >= 8:
-            cache.pop(next(iter(cache)))
-        cache[f] = (np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32), g["stride"])
-    return cache[f]
+    g = depth.grid(f)
+    return np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32), g["stride"]
 
 
-def _structure_near(depth: DepthMaps, cams: "Cameras", f: int, box: np.ndarray, z: float, cfg: Config) -> bool:
-    """Is there structure nearer than depth z (less the margin) within depth_fit_near_px of the box?"""
+def _structure_near(depth: DepthMaps, f: int, box: np.ndarray, z: float, cfg: Config) -> bool:
+    """Is there structure nearer than depth z (less the margin) within cut_near_px of the box?"""
     try:
         near, s = _structure_depth(depth, f)
     except KeyError:

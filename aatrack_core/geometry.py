@@ -51,6 +51,15 @@ def project(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> tuple
     return uv, z
 
 
+def cuboid_corners(xy, yaw: float, dims) -> np.ndarray:
+    """The 8 corners (8, 3) of a box of dims (length, width, height) standing on the plane z = 0 at xy, its length
+    along yaw."""
+    L, W, H = dims
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[xy[0] + c * a - s * b, xy[1] + s * a + c * b, z] for a in (-L / 2, L / 2)
+                     for b in (-W / 2, W / 2) for z in (0.0, H)])
+
+
 def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """Camera-frame ray directions with z = 1 through pixel centres: (H, W, 3) float32."""
     u = (np.arange(width, dtype=np.float32) + 0.5 - K[0, 2]) / K[0, 0]

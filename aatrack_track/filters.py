@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aatrack_core.geometry import project
+from aatrack_core.geometry import cuboid_corners, project
 from aatrack_core.vehicles import CLASS_DIMS
 
 from .appearance import ScoreMap
@@ -175,8 +175,8 @@ class PF2D:
             self.X = self.X[j]
             self.w = np.full(n, 1.0 / n)
         cl = clusters(self.X[:, :2], self.w, p.cluster_radius_frac * sz)
-        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c] + 1e-300) - self.est))
-        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best] + 1e-300)
+        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - self.est))
+        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
         self.size = sm.box[2:]
         conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
         self.m.update(img, self.est, self.size, conf)
@@ -257,8 +257,8 @@ class PF3D:
         sz = float(np.sqrt(size.prod()))
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
         euv, _ = self.seq.project(f, self.est, self.hz)
-        near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c] + 1e-300) - euv[0]))
-        occ_frac = float(np.average(occ_p[near], weights=self.w[near] + 1e-300))
+        near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c]) - euv[0]))
+        occ_frac = float(np.average(occ_p[near], weights=self.w[near]))
         is_flat = flat(sm, p.flat_peak * typical_peak(self.m), p.flat_spread)
         if self.occluded:
             near_score = float(sm.at(puv)[0])
@@ -285,8 +285,8 @@ class PF3D:
             self.w = np.full(n, 1.0 / n)
             uv = uv[j]
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
-        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c] + 1e-300) - pred))
-        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best] + 1e-300)
+        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - pred))
+        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
         return self._output(f, sm, self.est, False, particles=uv, clusters=cluster_summary(uv, self.w, cl))
 
     def _output(self, f, sm: ScoreMap, xy, occluded, particles=None, clusters=None):
@@ -307,11 +307,7 @@ class PF3D:
                                                              "clusters": clusters or [], "occluded": occluded}
 
     def _cuboid_box(self, f, xy, yaw):
-        L, Wd, Hh = self.dims
-        c, s = np.cos(yaw), np.sin(yaw)
-        P = np.array([[xy[0] + c * a - s * b, xy[1] + s * a + c * b, z] for a in (-L / 2, L / 2)
-                      for b in (-Wd / 2, Wd / 2) for z in (0.0, Hh)])
-        uv, z = project(self.seq.K[f], self.seq.R[f], self.seq.t[f], P)
+        uv, z = project(self.seq.K[f], self.seq.R[f], self.seq.t[f], cuboid_corners(xy, yaw, self.dims))
         if not (z > 0.5).all():
             return None
         return uv.max(0) - uv.min(0)
@@ -320,7 +316,7 @@ class PF3D:
         """Width and height of the cuboid's image box at xy, turned to the particles' heading and scaled by how
         the first frame's box compared with it; None until a heading is known."""
         if self.X is not None:
-            v = np.average(self.X[:, 2:], axis=0, weights=self.w + 1e-300)
+            v = np.average(self.X[:, 2:], axis=0, weights=self.w)
             if np.linalg.norm(v) > self.p.heading_min_speed_m:
                 self.yaw = float(np.arctan2(v[1], v[0]))
         if self.yaw is None:
