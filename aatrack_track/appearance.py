@@ -140,6 +140,18 @@ def _rfft2(x: np.ndarray) -> np.ndarray:
     return sfft.rfft2(np.asarray(x, np.float32), axes=(-2, -1))
 
 
+def _inside(shape, centre, side: float, n: int) -> np.ndarray:
+    """(n, n) mask of the feature cells of a search area that lie wholly inside the image. Cells beyond the border
+    would hold the border's replicated pixels, which stay where the image ends: learnt into the filter, they hold it
+    to the image instead of the target."""
+    H, W = shape[:2]
+    k = np.arange(n) * (side / n)
+    x0, y0 = centre[0] - side / 2, centre[1] - side / 2
+    mx = (x0 + k >= 0) & (x0 + k + side / n <= W)
+    my = (y0 + k >= 0) & (y0 + k + side / n <= H)
+    return np.outer(my, mx).astype(np.float32)
+
+
 def _subcell(row: np.ndarray, k: int) -> float:
     """Sub-cell offset of a peak from a parabola through it and its neighbours."""
     if k <= 0 or k >= len(row) - 1:
@@ -170,7 +182,8 @@ class DCF:
                               borderMode=cv2.BORDER_REPLICATE)
 
     def _feat(self, image, centre, side):
-        return _rfft2(self._feature_map(self._patch(image, centre, side)) * self.window)
+        mask = self.window * _inside(image.shape, centre, side, self.n)
+        return _rfft2(self._feature_map(self._patch(image, centre, side)) * mask)
 
     def _feature_map(self, patch):
         return features(patch)

@@ -72,6 +72,25 @@ class PF3DParams:
     ground, instead of a box of the first frame's shape: cars turn at the ring and their boxes change shape."""
     heading_min_speed_m: float = 0.2
     """The heading follows the particles' mean velocity when it exceeds this (metres per frame); held otherwise."""
+    box_occluded_fraction: float = 0.3
+    """The object is also occluded when this fraction of its predicted box lies behind structure."""
+    freeze_fraction: float = 0.1
+    """No appearance update while this fraction of the estimated box lies behind structure."""
+    redetect_windows: int = 4
+    """While occluded, also search this many windows over the particle cloud (the prediction's own window aside):
+    occlusions last 10-25 frames and cars turn at the ring, so the object reappears several of its sizes from
+    the constant-velocity prediction."""
+    redetect_radius_frac: float = 1.2
+    """Particles within this fraction of the target size of a window's centre are covered by that window."""
+    redetect_score: float = 0.6
+    """Score (fraction of the model's typical peak) a window away from the prediction needs to accept the object."""
+    occluded_speed_factor: float = 1.5
+    """While occluded, a particle's speed is held within this factor of the clear-frames speed (0: unbounded)."""
+    coast_check: bool = True
+    """Also declare the object hidden when structure covers it at its clear-frames velocity from the last estimate
+    (a car going behind a tree leaves the filter on the tree's edge, short of where the car went)."""
+    velocity_memory: float = 0.7
+    """Velocity kept for occlusions: running mean (this weight on the old value) over clear frames."""
 
 
 def stratified_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -204,6 +223,7 @@ class PF3D:
         self.size_z = self.size * z[0]  # size x depth is constant for a rigid object
         self.X = None
         self.occluded = False
+        self.v_clear = None
         self.est = self.s_prev
 
     def _search_ground(self, f, centre_uv, sm_half, k):
@@ -239,6 +259,11 @@ class PF3D:
         before = self.X.copy()
         self.X[:, :2] += self.X[:, 2:] + rng.normal(0, p.pos_noise_m, (n, 2))
         self.X[:, 2:] += rng.normal(0, p.vel_noise_m, (n, 2))
+        if self.occluded and p.occluded_speed_factor > 0:
+            # unmeasured, the velocity noise piles up; an occluded car keeps about its speed, not its heading
+            vmax = max(p.occluded_speed_factor * self.speed_occ, p.heading_min_speed_m)
+            sp = np.linalg.norm(self.X[:, 2:], axis=1, keepdims=True)
+            self.X[:, 2:] *= np.minimum(1.0, vmax / np.maximum(sp, 1e-9))
         pred = np.average(self.X[:, :2], axis=0, weights=self.w)
         puv, pz = self.seq.project(f, pred, self.hz)
         W, H = self.seq.size
@@ -260,14 +285,38 @@ class PF3D:
         near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c]) - euv[0]))
         occ_frac = float(np.average(occ_p[near], weights=self.w[near]))
         is_flat = flat(sm, p.flat_peak * typical_peak(self.m), p.flat_spread)
+        box_occ = self._box_hidden(f, puv[0], pz[0], size)
+        coast = None  # where the object would be at its clear-frames velocity, when structure hides it there
+        if not self.occluded and self.v_clear is not None and p.coast_check:
+            cxy = self.est + self.v_clear
+            cuv, cz = self.seq.project(f, cxy, self.hz)
+            if cz[0] > 1.0 and self._box_hidden(f, cuv[0], cz[0], self.size_z / cz[0]) >= p.box_occluded_fraction:
+                coast = cxy
+        was = self.occluded
         if self.occluded:
             near_score = float(sm.at(puv)[0])
-            visible_again = occ_frac < p.occluded_fraction and \
+            visible_again = occ_frac < p.occluded_fraction and box_occ < p.box_occluded_fraction and \
                 max(near_score, sm.confidence) >= p.reappear_score * typical_peak(self.m)
             self.occluded = not visible_again
         else:
-            self.occluded = occ_frac >= p.occluded_fraction or is_flat
+            self.occluded = occ_frac >= p.occluded_fraction or box_occ >= p.box_occluded_fraction or is_flat \
+                or coast is not None
+        if self.occluded and was and p.redetect_windows:
+            hit = self._redetect(f, img, uv, ~occ_p, sz, puv[0])
+            if hit is not None:  # seen again away from the prediction: measure there
+                sm, puv, pz, size = hit
+                sz = float(np.sqrt(size.prod()))
+                pred = self.seq.to_ground(f, puv[0], self.hz)[0]
+                self.occluded = False
         if self.occluded:  # use the prediction
+            if not was:
+                v = self.v_clear if self.v_clear is not None else np.average(self.X[:, 2:], axis=0, weights=self.w)
+                self.speed_occ = float(np.linalg.norm(v))
+            if not was and self.v_clear is not None:
+                self.X[:, 2:] = self.v_clear + rng.normal(0, p.vel_noise_m, (n, 2))
+                if coast is not None:
+                    self.X[:, :2] += coast - pred
+                    pred = coast
             self.est = pred
             return self._output(f, sm, pred, True, particles=uv, clusters=cluster_summary(uv, self.w, cl))
         k = int(p.redistribute * n)
@@ -287,16 +336,56 @@ class PF3D:
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
         best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - pred))
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
-        return self._output(f, sm, self.est, False, particles=uv, clusters=cluster_summary(uv, self.w, cl))
+        v = np.average(self.X[best, 2:], axis=0, weights=self.w[best])
+        if box_occ < p.freeze_fraction:
+            self.v_clear = v if self.v_clear is None else p.velocity_memory * self.v_clear + (1 - p.velocity_memory) * v
+        return self._output(f, sm, self.est, False, particles=uv, clusters=cluster_summary(uv, self.w, cl),
+                            learn=box_occ < p.freeze_fraction)
 
-    def _output(self, f, sm: ScoreMap, xy, occluded, particles=None, clusters=None):
+    def _redetect(self, f, img, uv, visible, sz, pred_uv):
+        """Search windows centred on particles drawn (by weight, spaced apart) from those in view and clear of
+        structure — where the object could be seen; a new draw every frame, so a wide cloud is covered over a few
+        frames. The best window where the appearance model finds the object clear of structure:
+        (score map, peak pixel (1, 2), depth (1,), size) or None."""
+        p = self.p
+        W, H = self.seq.size
+        ok = visible & np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) \
+            & (uv[:, 1] < H) & (np.linalg.norm(uv - pred_uv, axis=1) > p.redetect_radius_frac * sz)
+        need = p.redetect_score * typical_peak(self.m)
+        best = None
+        for _ in range(p.redetect_windows):
+            idx = np.flatnonzero(ok)
+            if not len(idx):
+                break
+            w = self.w[idx] + 1e-12
+            cuv = uv[self.rng.choice(idx, p=w / w.sum())]
+            ok &= np.linalg.norm(uv - cuv, axis=1) > p.redetect_radius_frac * sz
+            _, cz = self.seq.project(f, self.seq.to_ground(f, cuv, self.hz), self.hz)
+            size = self.size_z / max(cz[0], 1e-3)
+            sm = self.m.score(img, cuv, size)
+            if sm.confidence < need or (best is not None and sm.confidence <= best[0].confidence):
+                continue
+            peak = sm.box[:2] + sm.box[2:] / 2
+            if self._box_hidden(f, peak, cz[0], size) >= p.box_occluded_fraction:
+                continue
+            best = (sm, peak[None], cz, size)
+        return best
+
+    def _box_hidden(self, f, uv, z, size, n=5):
+        """Fraction of the object's box (a grid of n x n points) behind structure nearer than the object."""
+        g = (np.arange(n) + 0.5) / n - 0.5
+        U, V = np.meshgrid(uv[0] + g * size[0], uv[1] + g * size[1])
+        d = self.seq.depth.at(f, np.column_stack([U.ravel(), V.ravel()]))
+        return float((np.isfinite(d) & (d < z - self.p.occlusion_margin_m)).mean())
+
+    def _output(self, f, sm: ScoreMap, xy, occluded, particles=None, clusters=None, learn=True):
         uv, z = self.seq.project(f, xy, self.hz)
         size = self.size_z / max(z[0], 1e-3)
         # the appearance model's own scale estimate refines the size slowly
         if not occluded:
             self.size_z = 0.9 * self.size_z + 0.1 * sm.box[2:] * z[0]
         conf = sm.local_max(uv[0], self.p.confidence_radius_frac * float(np.sqrt(size.prod())))
-        if not occluded:
+        if not occluded and learn:
             self.m.update(self.seq.image(f), uv[0], size, conf)
         else:
             conf *= 0.5

@@ -1,0 +1,122 @@
+"""The 3d particle filter's occlusion handling on a hand-made scene: a static nadir camera 40 m above a textured
+ground, a block of structure 12 m high, and a round target (so turning does not change its look) that drives
+behind the block, turns there and comes out on another side."""
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from aatrack_core.geometry import pixel_to_plane, project
+from aatrack_track.appearance import DCF, DCFParams
+from aatrack_track.filters import PF3D, PF3DParams
+
+W, H, F = 480, 480, 600.0
+BLOCK = (200, 60, 310, 250)  # x0, y0, x1, y1 in pixels: structure 12 m above the ground
+R_TARGET = 24  # pixels
+
+
+class _Depth:
+    def at(self, f, uv):
+        uv = np.atleast_2d(uv)
+        x0, y0, x1, y1 = BLOCK
+        inside = (uv[:, 0] >= x0) & (uv[:, 0] < x1) & (uv[:, 1] >= y0) & (uv[:, 1] < y1)
+        return np.where(inside, 28.0, 40.0)
+
+
+class _Scene:
+    """What PF3D reads of a built sequence: frames, cameras, the ground plane and the depth maps."""
+
+    def __init__(self, path_uv):
+        rng = np.random.default_rng(3)
+        ground = rng.integers(90, 150, (H // 8 + 1, W // 8 + 1, 3)).astype(np.uint8)
+        self.ground = np.ascontiguousarray(np.repeat(np.repeat(ground, 8, 0), 8, 1)[:H, :W])
+        leaves = rng.integers(0, 90, (H // 6 + 1, W // 6 + 1)).astype(np.uint8)
+        self.leaves = np.repeat(np.repeat(leaves, 6, 0), 6, 1)[:H, :W]
+        self.path = np.asarray(path_uv, float)
+        self.size = (W, H)
+        n = len(self.path)
+        self.K = [np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])] * n
+        self.R = [np.diag([1.0, -1.0, -1.0])] * n  # camera z looks down
+        self.t = [np.array([0.0, 0.0, 40.0])] * n
+        self.depth = _Depth()
+
+    def image(self, f):
+        im = self.ground.copy()
+        c = tuple(int(round(v)) for v in self.path[f])
+        cv2.circle(im, c, R_TARGET, (30, 200, 240), -1)
+        cv2.circle(im, c, R_TARGET // 2, (40, 40, 40), -1)
+        x0, y0, x1, y1 = BLOCK
+        im[y0:y1, x0:x1] = np.stack([self.leaves[y0:y1, x0:x1] // 2, self.leaves[y0:y1, x0:x1] + 60,
+                                     self.leaves[y0:y1, x0:x1] // 3], -1)
+        return im
+
+    def hidden(self, f):
+        x0, y0, x1, y1 = BLOCK
+        u, v = self.path[f]
+        return u + R_TARGET > x0 and u - R_TARGET < x1 and v + R_TARGET > y0 and v - R_TARGET < y1
+
+    def to_ground(self, f, uv, height):
+        X, _ = pixel_to_plane(self.K[f], self.R[f], self.t[f], np.atleast_2d(uv), (0.0, 0.0, 1.0, height))
+        return X[:, :2]
+
+    def project(self, f, xy, height):
+        xy = np.atleast_2d(xy)
+        return project(self.K[f], self.R[f], self.t[f], np.column_stack([xy, np.full(len(xy), height)]))
+
+
+def _path(turn: bool):
+    """15 px (about 1 m) a frame to the right; with turn, downwards once under the block's middle."""
+    pts, u, v = [], 60.0, 150.0
+    for _ in range(30):
+        pts.append((u, v))
+        if turn and u >= 255:
+            v += 15
+        else:
+            u += 15
+    return pts
+
+
+def _track(scene, params=PF3DParams(), seed=0):
+    tr = PF3D(DCF(DCFParams()), scene, np.random.default_rng(seed), params)
+    c = scene.path[0]
+    tr.init(0, (c[0] - R_TARGET, c[1] - R_TARGET, 2 * R_TARGET, 2 * R_TARGET), 1)
+    out = []
+    for f in range(1, len(scene.path)):
+        b, conf, d = tr.step(f)
+        out.append((f, b[:2] + b[2:] / 2, conf, d["occluded"]))
+    return out
+
+
+def _after(scene, out):
+    """Centre errors (pixels) on the frames after the target came out from behind the block."""
+    hidden = [scene.hidden(f) for f, *_ in out]
+    last = max(i for i, h in enumerate(hidden) if h)
+    return [np.linalg.norm(c - scene.path[f]) for f, c, _, _ in out[last + 1:]]
+
+
+@pytest.mark.parametrize("turn", [False, True])
+def test_hidden_target_is_declared_occluded_and_found_again(turn):
+    scene = _Scene(_path(turn))
+    out = _track(scene)
+    hidden = np.array([scene.hidden(f) for f, *_ in out])
+    declared = np.array([o for *_, o in out])
+    # while wholly under the block the tracker says so (it may say so a little early or late at the edges)
+    x0, y0, x1, y1 = BLOCK
+    deep = np.array([x0 + R_TARGET <= scene.path[f][0] <= x1 - R_TARGET and y0 + R_TARGET <= scene.path[f][1] <= y1
+                     for f, *_ in out])
+    assert declared[deep].all()
+    assert not declared[:5].any()  # clear of the block at the start
+    err = _after(scene, out)
+    assert hidden.sum() >= 8 and len(err) >= 4
+    # found again within three frames of coming out, and held
+    assert max(err[3:]) < R_TARGET, err
+
+
+def test_a_turn_behind_structure_needs_the_search_over_the_particles():
+    """The constant-velocity prediction leaves the block on its right while the target comes out below it: only
+    the windows over the particle cloud find it (the check that the test above exercises that search)."""
+    scene = _Scene(_path(True))
+    err = _after(scene, _track(scene, dataclasses.replace(PF3DParams(), redetect_windows=0)))
+    assert min(err) > 2 * R_TARGET
