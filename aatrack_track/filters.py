@@ -37,15 +37,19 @@ class PF2DParams:
     """Weight = blurred score ** power (sharpens the choice between modes)."""
     confidence_radius_frac: float = 0.25
     """Confidence = highest raw score within this fraction of the target size of the estimate."""
+    init_velocity: bool = True
+    """Start from the second frame's estimate with its velocity, as the 3d filter does (False: at rest on the
+    first box)."""
 
 
 @dataclass(frozen=True)
 class PF3DParams:
     particles: int = 500
-    pos_noise_m: float = 0.6
-    """Gaussian noise on the two ground axes per frame (metres). Seq1, 12 objects, dcf: 0.25 / 0.12 (this and the
-    velocity noise) gave f_max 0.35, 0.4 / 0.2 gave 0.40, 0.6 / 0.3 gave 0.41 (cars turn and brake at the ring)."""
-    vel_noise_m: float = 0.3
+    pos_noise_m: float = 0.4
+    """Gaussian noise on the two ground axes per frame (metres). With the occlusion handling below (two runs,
+    seq0 / seq1): 0.6 / 0.3 (this and the velocity noise) gave dcf 0.441 / 0.529 and (one run) deep 0.464 / 0.499;
+    0.4 / 0.2 gave dcf 0.457 / 0.520, deep 0.486 / 0.527; 0.3 / 0.15 deep seq1 0.520."""
+    vel_noise_m: float = 0.2
     """Gaussian noise on the ground velocity per frame (metres per frame)."""
     redistribute: float = 0.1
     neff_frac: float = 0.5
@@ -155,7 +159,7 @@ class Original:
 
 
 class PF2D:
-    """Particle filter in image space over the score map (multi-modal: clusters, closest to the last estimate)."""
+    """Particle filter in image space over the score map (multi-modal: clusters, closest to the prediction)."""
 
     def __init__(self, model, seq, rng, params: PF2DParams = PF2DParams()):
         self.m, self.seq, self.rng, self.p = model, seq, rng, params
@@ -167,12 +171,30 @@ class PF2D:
         self.X = np.column_stack([np.tile(c, (self.p.particles, 1)), np.zeros((self.p.particles, 2))])
         self.est = c
         self.w = np.full(self.p.particles, 1.0 / self.p.particles)
+        self.started = False
 
     def step(self, f):
         p, rng = self.p, self.rng
         img = self.seq.image(f)
         sz = float(np.sqrt(self.size.prod()))
         n = len(self.X)
+        if not self.started and p.init_velocity:
+            # second frame, as the 3d filter: particles spread over the search area, weighted, resampled -> the
+            # estimate and the velocity from the first box to it
+            self.started = True
+            sm = self.m.score(img, self.est, self.size)
+            half = sm.scores.shape[0] / 2 * sm.cell_px
+            U = sm.centre + rng.uniform(-half, half, (n, 2))
+            w = np.clip(sm.smoothed(p.likelihood_sigma_frac * sz).at(U), 0, None) ** p.likelihood_power + 1e-9
+            j = stratified_resample(w / w.sum(), rng)
+            c = U[j].mean(0)
+            self.X = np.column_stack([U[j], np.tile(c - self.est, (n, 1))])
+            self.est = c
+            self.size = sm.box[2:]
+            conf = sm.local_max(c, p.confidence_radius_frac * sz)
+            self.m.update(img, c, self.size, conf)
+            return np.r_[c - self.size / 2, self.size], conf, {"score": sm, "particles": self.X[:, :2],
+                                                               "clusters": [], "occluded": False}
         self.X[:, :2] += self.X[:, 2:] + rng.normal(0, p.pos_noise_frac * sz, (n, 2))
         self.X[:, 2:] += rng.normal(0, p.vel_noise_frac * sz, (n, 2))
         pred = np.average(self.X[:, :2], axis=0, weights=self.w)
@@ -194,7 +216,7 @@ class PF2D:
             self.X = self.X[j]
             self.w = np.full(n, 1.0 / n)
         cl = clusters(self.X[:, :2], self.w, p.cluster_radius_frac * sz)
-        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - self.est))
+        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - pred))
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
         self.size = sm.box[2:]
         conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
