@@ -67,12 +67,12 @@ class _Scene:
 
 
 def _path(turn: bool):
-    """15 px (about 1 m) a frame to the right; with turn, downwards once under the block's middle."""
+    """15 px (about 1 m) a frame to the right; with turn, 45 degrees downwards once under the block's middle."""
     pts, u, v = [], 60.0, 150.0
     for _ in range(30):
         pts.append((u, v))
         if turn and u >= 255:
-            v += 15
+            u, v = u + 15 / np.sqrt(2), v + 15 / np.sqrt(2)
         else:
             u += 15
     return pts
