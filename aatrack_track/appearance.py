@@ -143,7 +143,8 @@ def _rfft2(x: np.ndarray) -> np.ndarray:
 def _inside(shape, centre, side: float, n: int) -> np.ndarray:
     """(n, n) mask of the feature cells of a search area that lie wholly inside the image. Cells beyond the border
     would hold the border's replicated pixels, which stay where the image ends: learnt into the filter, they hold it
-    to the image instead of the target."""
+    to the image instead of the target. Masking them (one run, dcf seq0 / seq1): original 0.358 / 0.425 ->
+    0.365 / 0.436, 3d 0.422 / 0.512 -> 0.429 / 0.532."""
     H, W = shape[:2]
     k = np.arange(n) * (side / n)
     x0, y0 = centre[0] - side / 2, centre[1] - side / 2

@@ -39,7 +39,8 @@ class PF2DParams:
     """Confidence = highest raw score within this fraction of the target size of the estimate."""
     init_velocity: bool = True
     """Start from the second frame's estimate with its velocity, as the 3d filter does (False: at rest on the
-    first box)."""
+    first box, where the particles lagged a car moving 10 px a frame until a distractor won). One run, deep seq1:
+    0.460 -> 0.477; with it and the cluster nearest the prediction, dcf 2d (two runs) 0.368 / 0.446 -> 0.415 / 0.468."""
 
 
 @dataclass(frozen=True)
@@ -77,22 +78,32 @@ class PF3DParams:
     heading_min_speed_m: float = 0.2
     """The heading follows the particles' mean velocity when it exceeds this (metres per frame); held otherwise."""
     box_occluded_fraction: float = 0.3
-    """The object is also occluded when this fraction of its predicted box lies behind structure."""
+    """The object is also occluded when this fraction of its predicted box (a 5 x 5 grid of the depth map) lies
+    behind structure. The particle rule alone missed cars going behind trees: the score's peak stays on the
+    visible part and then on the tree's edge, so the cluster never gets behind the structure (seq1 object 8: the
+    filter sat on the edge with rising confidence while the car went on). With it, this freeze and the velocity
+    memory (one run, dcf seq0 / seq1): 0.405 / 0.482 -> 0.406 / 0.497; at 0.1 / 0.2 (this and the freeze)
+    0.411 / 0.484 and 0.411 / 0.479; in five runs at 0.4: within 0.01."""
     freeze_fraction: float = 0.1
-    """No appearance update while this fraction of the estimated box lies behind structure."""
-    redetect_windows: int = 4
+    """No appearance update while this fraction of the estimated box lies behind structure (the model would learn
+    the occluder)."""
+    redetect_windows: int = 8
     """While occluded, also search this many windows over the particle cloud (the prediction's own window aside):
     occlusions last 10-25 frames and cars turn at the ring, so the object reappears several of its sizes from
-    the constant-velocity prediction."""
+    the constant-velocity prediction (measured on the tracks' ground paths: median error at reappearance 3.4 /
+    2.9 object sizes on seq0 / seq1; a constant turn rate 4.1 / 1.8). With four windows (one run, dcf):
+    0.406 / 0.497 -> 0.422 / 0.511; four -> eight (five runs): 0.452 / 0.513 -> 0.452 / 0.517, twelve 0.452 /
+    0.514."""
     redetect_radius_frac: float = 1.2
     """Particles within this fraction of the target size of a window's centre are covered by that window."""
     redetect_score: float = 0.6
-    """Score (fraction of the model's typical peak) a window away from the prediction needs to accept the object."""
+    """Score (fraction of the model's typical peak) a window away from the prediction needs to accept the object.
+    At 0.5 (five runs, eight windows): dcf 0.453 / 0.519 but deep 0.477 / 0.508 -> 0.466 / 0.501 (the deep model's
+    maps are flatter, so a lower bar accepts other cars); 0.8: dcf 0.436 / 0.505 (two runs)."""
     occluded_speed_factor: float = 1.5
-    """While occluded, a particle's speed is held within this factor of the clear-frames speed (0: unbounded)."""
-    coast_check: bool = True
-    """Also declare the object hidden when structure covers it at its clear-frames velocity from the last estimate
-    (a car going behind a tree leaves the filter on the tree's edge, short of where the car went)."""
+    """While occluded, a particle's speed is held within this factor of the clear-frames speed (0: unbounded).
+    Unmeasured for 20 frames, the velocity noise spread the cloud over thousands of pixels (seq0 object 7) and the
+    search windows found nothing. Two runs, dcf: 0.441 / 0.512 -> 0.441 / 0.529; 1.2: 0.443 / 0.526."""
     velocity_memory: float = 0.7
     """Velocity kept for occlusions: running mean (this weight on the old value) over clear frames."""
 
@@ -308,12 +319,6 @@ class PF3D:
         occ_frac = float(np.average(occ_p[near], weights=self.w[near]))
         is_flat = flat(sm, p.flat_peak * typical_peak(self.m), p.flat_spread)
         box_occ = self._box_hidden(f, puv[0], pz[0], size)
-        coast = None  # where the object would be at its clear-frames velocity, when structure hides it there
-        if not self.occluded and self.v_clear is not None and p.coast_check:
-            cxy = self.est + self.v_clear
-            cuv, cz = self.seq.project(f, cxy, self.hz)
-            if cz[0] > 1.0 and self._box_hidden(f, cuv[0], cz[0], self.size_z / cz[0]) >= p.box_occluded_fraction:
-                coast = cxy
         was = self.occluded
         if self.occluded:
             near_score = float(sm.at(puv)[0])
@@ -321,8 +326,7 @@ class PF3D:
                 max(near_score, sm.confidence) >= p.reappear_score * typical_peak(self.m)
             self.occluded = not visible_again
         else:
-            self.occluded = occ_frac >= p.occluded_fraction or box_occ >= p.box_occluded_fraction or is_flat \
-                or coast is not None
+            self.occluded = occ_frac >= p.occluded_fraction or box_occ >= p.box_occluded_fraction or is_flat
         if self.occluded and was and p.redetect_windows:
             hit = self._redetect(f, img, uv, ~occ_p, sz, puv[0])
             if hit is not None:  # seen again away from the prediction: measure there
@@ -331,14 +335,10 @@ class PF3D:
                 pred = self.seq.to_ground(f, puv[0], self.hz)[0]
                 self.occluded = False
         if self.occluded:  # use the prediction
-            if not was:
-                v = self.v_clear if self.v_clear is not None else np.average(self.X[:, 2:], axis=0, weights=self.w)
-                self.speed_occ = float(np.linalg.norm(v))
-            if not was and self.v_clear is not None:
-                self.X[:, 2:] = self.v_clear + rng.normal(0, p.vel_noise_m, (n, 2))
-                if coast is not None:
-                    self.X[:, :2] += coast - pred
-                    pred = coast
+            if not was:  # going behind: carry the clear-frames velocity, and bound the speed by it
+                if self.v_clear is not None:
+                    self.X[:, 2:] = self.v_clear + rng.normal(0, p.vel_noise_m, (n, 2))
+                self.speed_occ = float(np.linalg.norm(np.average(self.X[:, 2:], axis=0, weights=self.w)))
             self.est = pred
             return self._output(f, sm, pred, True, particles=uv, clusters=cluster_summary(uv, self.w, cl))
         k = int(p.redistribute * n)
