@@ -86,7 +86,7 @@ class PF3DParams:
     0.411 / 0.484 and 0.411 / 0.479; in five runs at 0.4: within 0.01."""
     freeze_fraction: float = 0.1
     """No appearance update while this fraction of the estimated box lies behind structure (the model would learn
-    the occluder)."""
+    the occluder); the frame's confidence is halved, as for a hidden object."""
     redetect_windows: int = 8
     """While occluded, also search this many windows over the particle cloud (the prediction's own window aside):
     occlusions last 10-25 frames and cars turn at the ring, so the object reappears several of its sizes from
@@ -256,7 +256,8 @@ class PF3D:
         self.size_z = self.size * z[0]  # size x depth is constant for a rigid object
         self.X = None
         self.occluded = False
-        self.v_clear = None
+        self.v_clear = None  # velocity over the clear frames, carried into occlusions
+        self.speed_occ = 0.0  # speed when the object went behind structure
         self.est = self.s_prev
 
     def _search_ground(self, f, centre_uv, sm_half, k):
@@ -409,7 +410,7 @@ class PF3D:
         conf = sm.local_max(uv[0], self.p.confidence_radius_frac * float(np.sqrt(size.prod())))
         if not occluded and learn:
             self.m.update(self.seq.image(f), uv[0], size, conf)
-        else:
+        else:  # hidden or partly hidden: nothing learnt, and half the confidence reported
             conf *= 0.5
         box_size = self._cuboid_size(f, xy) if self.p.box_from_cuboid else None
         if box_size is None:
