@@ -146,6 +146,13 @@ def typical_peak(model) -> float:
     return float(getattr(getattr(model, "p", None), "typical_peak", 1.0))
 
 
+def likelihood(sm: ScoreMap, uv: np.ndarray, size: float, p) -> np.ndarray:
+    """Particle weights at pixels uv: the score map blurred by p.likelihood_sigma_frac of the target size (a
+    usable slope), raised to p.likelihood_power. Taking the map's median off first (for the deep model's flatter
+    maps) was measured and dropped: two runs, deep 2d 0.456 / 0.472 -> 0.446 / 0.487, deep 3d seq1 0.512 -> 0.504."""
+    return np.clip(sm.smoothed(p.likelihood_sigma_frac * size).at(uv), 0, None) ** p.likelihood_power + 1e-9
+
+
 def flat(sm: ScoreMap, peak: float, spread: float) -> bool:
     s = sm.scores
     pk = float(s.max())
@@ -196,7 +203,7 @@ class PF2D:
             sm = self.m.score(img, self.est, self.size)
             half = sm.scores.shape[0] / 2 * sm.cell_px
             U = sm.centre + rng.uniform(-half, half, (n, 2))
-            w = np.clip(sm.smoothed(p.likelihood_sigma_frac * sz).at(U), 0, None) ** p.likelihood_power + 1e-9
+            w = likelihood(sm, U, sz, p)
             j = stratified_resample(w / w.sum(), rng)
             c = U[j].mean(0)
             self.X = np.column_stack([U[j], np.tile(c - self.est, (n, 1))])
@@ -219,7 +226,7 @@ class PF2D:
         half = sm.scores.shape[0] / 2 * sm.cell_px
         self.X[idx, :2] = sm.centre + rng.uniform(-half, half, (k, 2))
         self.X[idx, 2:] = 0
-        like = np.clip(sm.smoothed(p.likelihood_sigma_frac * sz).at(self.X[:, :2]), 0, None) ** p.likelihood_power + 1e-9
+        like = likelihood(sm, self.X[:, :2], sz, p)
         self.w = self.w * like
         self.w /= self.w.sum()
         if 1.0 / np.sum(self.w ** 2) < p.neff_frac * n:
@@ -281,7 +288,7 @@ class PF3D:
             G = self._search_ground(f, uv0[0], half, n)
             uv, _ = self.seq.project(f, G, self.hz)
             sz0 = float(np.sqrt(self.size.prod()))
-            w = np.clip(sm.smoothed(p.likelihood_sigma_frac * sz0).at(uv), 0, None) ** p.likelihood_power + 1e-9
+            w = likelihood(sm, uv, sz0, p)
             w /= w.sum()
             j = stratified_resample(w, rng)
             s0 = G[j].mean(0)
@@ -348,7 +355,7 @@ class PF3D:
         self.X[idx, :2] = self._search_ground(f, puv[0], half, k)
         self.X[idx, 2:] = np.average(self.X[:, 2:], axis=0, weights=self.w)
         uv, z = self.seq.project(f, self.X[:, :2], self.hz)
-        like = np.clip(sm.smoothed(p.likelihood_sigma_frac * sz).at(uv), 0, None) ** p.likelihood_power + 1e-9
+        like = likelihood(sm, uv, sz, p)
         self.w = self.w * like
         self.w /= self.w.sum()
         if 1.0 / np.sum(self.w ** 2) < p.neff_frac * n:
