@@ -204,11 +204,14 @@ class DCF:
         self.B = (X * np.conj(X)).real.sum(0) + self.p.lam
         if self.p.init_rotations:
             patch = self._patch(image, self.centre, side)
+            inside_px = _inside(image.shape, self.centre, side, self.p.size)  # the patch's pixels within the image
             c = (self.p.size / 2 - 0.5, self.p.size / 2 - 0.5)
             for a in self.p.init_rotations:
                 M = cv2.getRotationMatrix2D(c, a, 1.0)
-                Xr = _rfft2(self._feature_map(cv2.warpAffine(patch, M, patch.shape[1::-1],
-                                                             borderMode=cv2.BORDER_REPLICATE)) * self.window)
+                rot = cv2.warpAffine(patch, M, patch.shape[1::-1], borderMode=cv2.BORDER_REPLICATE)
+                inside = cv2.resize(cv2.warpAffine(inside_px, M, patch.shape[1::-1], flags=cv2.INTER_NEAREST),
+                                    (n, n), interpolation=cv2.INTER_AREA) > 0.999  # cells wholly in the image
+                Xr = _rfft2(self._feature_map(rot) * (self.window * inside))
                 self.A += self.Y[None] * np.conj(Xr)
                 self.B += (Xr * np.conj(Xr)).real.sum(0) + self.p.lam
             k = 1 + len(self.p.init_rotations)

@@ -83,7 +83,7 @@ class PF3DParams:
     visible part and then on the tree's edge, so the cluster never gets behind the structure (seq1 object 8: the
     filter sat on the edge with rising confidence while the car went on). With it, this freeze and the velocity
     memory (one run, dcf seq0 / seq1): 0.405 / 0.482 -> 0.406 / 0.497; at 0.1 / 0.2 (this and the freeze)
-    0.411 / 0.484 and 0.411 / 0.479; in five runs at 0.4: within 0.01."""
+    0.411 / 0.484 and 0.411 / 0.479; two runs at 0.4: 0.441 / 0.512 -> 0.442 / 0.520."""
     freeze_fraction: float = 0.1
     """No appearance update while this fraction of the estimated box lies behind structure (the model would learn
     the occluder); the frame's confidence is halved, as for a hidden object."""
@@ -98,8 +98,9 @@ class PF3DParams:
     """Particles within this fraction of the target size of a window's centre are covered by that window."""
     redetect_score: float = 0.6
     """Score (fraction of the model's typical peak) a window away from the prediction needs to accept the object.
-    At 0.5 (five runs, eight windows): dcf 0.453 / 0.519 but deep 0.477 / 0.508 -> 0.466 / 0.501 (the deep model's
-    maps are flatter, so a lower bar accepts other cars); 0.8: dcf 0.436 / 0.505 (two runs)."""
+    Five runs: 0.5 with eight windows gave dcf 0.453 / 0.519 (0.452 / 0.517 at 0.6) but deep 0.466 / 0.501
+    against 0.477 / 0.508 at 0.6 with four windows (the deep model's maps are flatter, so a lower bar accepts other
+    cars); two runs, four windows: 0.8 gave dcf 0.436 / 0.505 against 0.441 / 0.512."""
     occluded_speed_factor: float = 1.5
     """While occluded, a particle's speed is held within this factor of the clear-frames speed (0: unbounded).
     Unmeasured for 20 frames, the velocity noise spread the cloud over thousands of pixels (seq0 object 7) and the
