@@ -5,7 +5,10 @@ ATOM/DiMP): ``init(image, box)``; ``score(image, centre, size) -> ScoreMap``
 (a dense similarity map over a search area around ``centre``, its mapping from
 map cells to image pixels, the best box and a confidence); ``update(image,
 centre, size)`` learns at a position the caller chooses — the particle filters
-override the model's own maximum with their estimate. A model may declare the
+override the model's own maximum with their estimate. Each takes an optional
+``mask`` (an image-sized array, 1 where a pixel may be used, 0 where it may
+not): the 3d filter masks the structure that stands in front of the object, so
+an occluder is neither learnt nor matched. A model may declare the
 score-map peak it typically shows on its target (``params.typical_peak``); the
 particle filters' flat-score and reappearance thresholds are fractions of it.
 """
@@ -182,14 +185,21 @@ class DCF:
         return cv2.warpAffine(image, M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
 
-    def _feat(self, image, centre, side):
-        mask = self.window * _inside(image.shape, centre, side, self.n)
-        return _rfft2(self._feature_map(self._patch(image, centre, side)) * mask)
+    def _usable(self, mask, centre, side):
+        """(n, n) fraction of each feature cell's pixels the caller's mask allows (1 without a mask)."""
+        if mask is None:
+            return 1.0
+        m = self._patch(np.asarray(mask, np.float32), centre, side)
+        return cv2.resize(m, (self.n, self.n), interpolation=cv2.INTER_AREA)
+
+    def _feat(self, image, centre, side, mask=None):
+        w = self.window * _inside(image.shape, centre, side, self.n) * self._usable(mask, centre, side)
+        return _rfft2(self._feature_map(self._patch(image, centre, side)) * w)
 
     def _feature_map(self, patch):
         return features(patch)
 
-    def init(self, image: np.ndarray, box) -> None:
+    def init(self, image: np.ndarray, box, mask=None) -> None:
         x, y, w, h = box
         self.size = np.array([w, h], float)
         self.centre = np.array([x + w / 2, y + h / 2])
@@ -199,12 +209,14 @@ class DCF:
         yy, xx = np.mgrid[0:n, 0:n] - n // 2
         g = np.exp(-0.5 * (xx ** 2 + yy ** 2) / sig ** 2)
         self.Y = _rfft2(np.fft.ifftshift(g).astype(np.float32))
-        X = self._feat(image, self.centre, side)
+        X = self._feat(image, self.centre, side, mask)
         self.A = self.Y[None] * np.conj(X)
         self.B = (X * np.conj(X)).real.sum(0) + self.p.lam
         if self.p.init_rotations:
             patch = self._patch(image, self.centre, side)
             inside_px = _inside(image.shape, self.centre, side, self.p.size)  # the patch's pixels within the image
+            if mask is not None:  # ... and allowed by the caller's mask
+                inside_px = inside_px * (self._patch(np.asarray(mask, np.float32), self.centre, side) > 0.5)
             c = (self.p.size / 2 - 0.5, self.p.size / 2 - 0.5)
             for a in self.p.init_rotations:
                 M = cv2.getRotationMatrix2D(c, a, 1.0)
@@ -225,13 +237,13 @@ class DCF:
         R = sfft.irfft2((self.A * X).sum(0) / self.B, s=(self.n, self.n), axes=(-2, -1))
         return np.fft.fftshift(R) / self.peak0
 
-    def score(self, image: np.ndarray, centre=None, size=None) -> ScoreMap:
+    def score(self, image: np.ndarray, centre=None, size=None, mask=None) -> ScoreMap:
         centre = self.centre if centre is None else np.asarray(centre, float)
         size = self.size if size is None else np.asarray(size, float)
         best = None
         for sc in self.p.scales:
             side = self.p.search_scale * np.sqrt(size[0] * size[1]) * sc
-            s = self._respond(self._feat(image, centre, side)).astype(np.float32)
+            s = self._respond(self._feat(image, centre, side, mask)).astype(np.float32)
             pk = float(s.max())
             if best is None or pk > best[0]:
                 best = (pk, s, side, sc)
@@ -244,7 +256,7 @@ class DCF:
         box = np.r_[pos - new_size / 2, new_size]
         return ScoreMap(s, centre.copy(), cell, box, float(np.clip(pk, 0, 1.5)))
 
-    def update(self, image: np.ndarray, centre, size, confidence: float) -> None:
+    def update(self, image: np.ndarray, centre, size, confidence: float, mask=None) -> None:
         """Learn at the given position (the caller's estimate), only from valid frames."""
         self.centre = np.asarray(centre, float)
         self.size = np.asarray(size, float)
@@ -254,7 +266,7 @@ class DCF:
         if self.frames_seen % self.p.update_every:
             return
         side = self.p.search_scale * np.sqrt(self.size[0] * self.size[1])
-        X = self._feat(image, self.centre, side)
+        X = self._feat(image, self.centre, side, mask)
         eta = self.p.learning_rate
         self.A = (1 - eta) * self.A + eta * self.Y[None] * np.conj(X)
         self.B = (1 - eta) * self.B + eta * ((X * np.conj(X)).real.sum(0) + self.p.lam)

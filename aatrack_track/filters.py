@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from aatrack_core.geometry import cuboid_corners, project
@@ -31,6 +32,9 @@ class PF2DParams:
     typical peak (its ``typical_peak``: score maps are calibrated differently per model)."""
     cluster_radius_frac: float = 0.6
     """Particles within this fraction of the target size of a cluster seed belong to it."""
+    cluster_min_weight: float = 0.0
+    """Only clusters holding at least this fraction of the heaviest cluster's weight are object clusters; the
+    closest of those to the prediction is taken."""
     likelihood_sigma_frac: float = 0.1
     """Particles are weighted by the score map blurred by this fraction of the target size."""
     likelihood_power: float = 8.0
@@ -69,6 +73,9 @@ class PF3DParams:
     """Score needed near the expected position to accept the object as visible again (fraction of the model's
     typical peak)."""
     cluster_radius_frac: float = 0.6
+    cluster_min_weight: float = 0.0
+    """Only clusters holding at least this fraction of the heaviest cluster's weight are object clusters; the
+    closest of those to the prediction is taken."""
     likelihood_sigma_frac: float = 0.1
     likelihood_power: float = 8.0
     confidence_radius_frac: float = 0.25
@@ -107,6 +114,11 @@ class PF3DParams:
     search windows found nothing. Two runs, dcf: 0.441 / 0.512 -> 0.441 / 0.529; 1.2: 0.443 / 0.526."""
     velocity_memory: float = 0.7
     """Velocity kept for occlusions: running mean (this weight on the old value) over clear frames."""
+    mask_structure: bool = True
+    """The appearance model neither learns nor matches pixels where the depth map has structure in front of the
+    object (occlusion_margin_m nearer than it): a tree over the first box was learnt as the target and held the
+    filter (seq1 object 19, deep model: on the tree from the first step). One run, seq0 / seq1: dcf 0.429 / 0.514
+    -> 0.453 / 0.530, deep 0.467 / 0.503 -> 0.472 / 0.516."""
 
 
 def stratified_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -140,6 +152,15 @@ def clusters(uv: np.ndarray, w: np.ndarray, radius: float, max_clusters: int = 6
 def cluster_summary(uv: np.ndarray, w: np.ndarray, cl: list[np.ndarray]) -> list[tuple[np.ndarray, float]]:
     """(weighted centre in pixels, total weight) of each cluster, for pictures and videos."""
     return [(np.average(uv[c], axis=0, weights=w[c] + 1e-12), float(w[c].sum())) for c in cl if len(c)]
+
+
+def closest_cluster(X: np.ndarray, w: np.ndarray, cl: list[np.ndarray], target: np.ndarray,
+                    min_weight: float = 0.0) -> np.ndarray:
+    """The cluster (of positions X) whose weighted centre is closest to target, among those holding at least
+    min_weight of the heaviest cluster's weight."""
+    mass = np.array([w[c].sum() for c in cl])
+    keep = [c for c, m in zip(cl, mass) if m >= min_weight * mass.max()] or cl
+    return min(keep, key=lambda c: np.linalg.norm(np.average(X[c], axis=0, weights=w[c]) - target))
 
 
 def typical_peak(model) -> float:
@@ -235,7 +256,7 @@ class PF2D:
             self.X = self.X[j]
             self.w = np.full(n, 1.0 / n)
         cl = clusters(self.X[:, :2], self.w, p.cluster_radius_frac * sz)
-        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - pred))
+        best = closest_cluster(self.X[:, :2], self.w, cl, pred, p.cluster_min_weight)
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
         self.size = sm.box[2:]
         conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
@@ -252,7 +273,6 @@ class PF3D:
         self.m, self.seq, self.rng, self.p = model, seq, rng, params
 
     def init(self, f, box, class_id: int = 1):
-        self.m.init(self.seq.image(f), box)
         self.dims = CLASS_DIMS.get(class_id, CLASS_DIMS[1])
         self.hz = self.dims[2] / 2
         self.f0, self.box0 = f, np.asarray(box, float)
@@ -262,6 +282,7 @@ class PF3D:
         self.size = np.array(box[2:], float)
         _, z = self.seq.project(f, self.s_prev, self.hz)
         self.size_z = self.size * z[0]  # size x depth is constant for a rigid object
+        self.m.init(self.seq.image(f), box, mask=self._mask(f, z[0]))
         self.X = None
         self.occluded = False
         self.v_clear = None  # velocity over the clear frames, carried into occlusions
@@ -283,8 +304,8 @@ class PF3D:
         img = self.seq.image(f)
         n = p.particles
         if self.X is None:  # second frame: spread over the projected search area, weight, resample -> s_0
-            uv0, _ = self.seq.project(f, self.s_prev, self.hz)
-            sm = self.m.score(img, uv0[0], self.size)
+            uv0, z0 = self.seq.project(f, self.s_prev, self.hz)
+            sm = self.m.score(img, uv0[0], self.size, mask=self._mask(f, z0[0]))
             half = sm.scores.shape[0] / 2 * sm.cell_px
             G = self._search_ground(f, uv0[0], half, n)
             uv, _ = self.seq.project(f, G, self.hz)
@@ -317,7 +338,7 @@ class PF3D:
             puv, pz = self.seq.project(f, pred, self.hz)
         uv, z = self.seq.project(f, self.X[:, :2], self.hz)
         size = self.size_z / max(pz[0], 1e-3)
-        sm = self.m.score(img, puv[0], size)
+        sm = self.m.score(img, puv[0], size, mask=self._mask(f, pz[0]))
         # depth-based occlusion test on the cluster nearest the previous estimate
         d = self.seq.depth.at(f, uv)
         occ_p = np.isfinite(d) & (d < z - p.occlusion_margin_m)
@@ -365,7 +386,7 @@ class PF3D:
             self.w = np.full(n, 1.0 / n)
             uv = uv[j]
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
-        best = min(cl, key=lambda c: np.linalg.norm(np.average(self.X[c, :2], axis=0, weights=self.w[c]) - pred))
+        best = closest_cluster(self.X[:, :2], self.w, cl, pred, p.cluster_min_weight)
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
         v = np.average(self.X[best, 2:], axis=0, weights=self.w[best])
         if box_occ < p.freeze_fraction:
@@ -393,7 +414,7 @@ class PF3D:
             ok &= np.linalg.norm(uv - cuv, axis=1) > p.redetect_radius_frac * sz
             _, cz = self.seq.project(f, self.seq.to_ground(f, cuv, self.hz), self.hz)
             size = self.size_z / max(cz[0], 1e-3)
-            sm = self.m.score(img, cuv, size)
+            sm = self.m.score(img, cuv, size, mask=self._mask(f, cz[0]))
             if sm.confidence < need or (best is not None and sm.confidence <= best[0].confidence):
                 continue
             peak = sm.box[:2] + sm.box[2:] / 2
@@ -401,6 +422,21 @@ class PF3D:
                 continue
             best = (sm, peak[None], cz, size)
         return best
+
+    def _mask(self, f, z):
+        """Image-sized float32 mask, 0 where the depth map has structure nearer than depth z (less the margin);
+        None when there is none (or masking is off)."""
+        if not self.p.mask_structure or not np.isfinite(z):
+            return None
+        g = self.seq.depth.grid(f)
+        front = g["structure"] & g["valid"] & (g["depth"] < z - self.p.occlusion_margin_m)
+        if not front.any():
+            return None
+        s = g["stride"]
+        W, H = self.seq.size
+        m = cv2.resize((~front).astype(np.float32), (front.shape[1] * s, front.shape[0] * s),
+                       interpolation=cv2.INTER_NEAREST)
+        return np.ascontiguousarray(m[:H, :W])
 
     def _box_hidden(self, f, uv, z, size, n=5):
         """Fraction of the object's box (a grid of n x n points) behind structure nearer than the object."""
@@ -417,7 +453,7 @@ class PF3D:
             self.size_z = 0.9 * self.size_z + 0.1 * sm.box[2:] * z[0]
         conf = sm.local_max(uv[0], self.p.confidence_radius_frac * float(np.sqrt(size.prod())))
         if not occluded and learn:
-            self.m.update(self.seq.image(f), uv[0], size, conf)
+            self.m.update(self.seq.image(f), uv[0], size, conf, mask=self._mask(f, z[0]))
         else:  # hidden or partly hidden: nothing learnt, and half the confidence reported
             conf *= 0.5
         box_size = self._cuboid_size(f, xy) if self.p.box_from_cuboid else None

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from aatrack_core.geometry import pixel_to_plane, project
-from aatrack_track.appearance import DCF, DCFParams
+from aatrack_track.appearance import DCF, DCFParams, DeepDCF
 from aatrack_track.filters import PF3D, PF3DParams
 
 W, H, F = 480, 480, 600.0
@@ -23,6 +23,11 @@ class _Depth:
         x0, y0, x1, y1 = BLOCK
         inside = (uv[:, 0] >= x0) & (uv[:, 0] < x1) & (uv[:, 1] >= y0) & (uv[:, 1] < y1)
         return np.where(inside, 28.0, 40.0)
+
+    def grid(self, f, stride=4):
+        v, u = np.mgrid[0:H:stride, 0:W:stride] + stride / 2
+        d = self.at(f, np.column_stack([u.ravel(), v.ravel()])).reshape(u.shape)
+        return {"depth": d.astype(np.float16), "structure": d < 40.0, "valid": np.ones(u.shape, bool), "stride": stride}
 
 
 class _Scene:
@@ -120,3 +125,33 @@ def test_a_turn_behind_structure_needs_the_search_over_the_particles():
     scene = _Scene(_path(True))
     err = _after(scene, _track(scene, dataclasses.replace(PF3DParams(), redetect_windows=0)))
     assert min(err) > 2 * R_TARGET
+
+
+@pytest.mark.parametrize("start,dx", [(305, 30), (310, 30), (315, 40)])
+def test_structure_over_the_first_box_is_neither_learnt_nor_matched(start, dx):
+    """The target starts with part of it under the block and drives out. With the mask the 3d filter passes
+    (structure in front of the object), the deep model learns and matches the target alone and finds it in the
+    next frame; without it, it holds on to the block's edge that it learnt as the target."""
+    x0, y0, x1, y1 = BLOCK
+    scene = _Scene([(start, 150.0), (start + dx, 150.0)])
+    mask = np.ones((H, W), np.float32)
+    mask[y0:y1, x0:x1] = 0
+    err = []
+    for m in (mask, None):
+        model = DeepDCF()
+        model.init(scene.image(0), (start - R_TARGET, 150 - R_TARGET, 2 * R_TARGET, 2 * R_TARGET), mask=m)
+        sm = model.score(scene.image(1), np.array([start, 150.0]), np.array([2.0 * R_TARGET] * 2), mask=m)
+        err.append(float(np.linalg.norm(sm.box[:2] + sm.box[2:] / 2 - scene.path[1])))
+    assert err[0] < R_TARGET / 4, err
+    assert err[1] > R_TARGET, err
+
+
+def test_the_filter_masks_only_structure_in_front_of_the_object():
+    scene = _Scene(_path(False))
+    tr = PF3D(DCF(DCFParams()), scene, np.random.default_rng(0))
+    x0, y0, x1, y1 = BLOCK
+    m = tr._mask(0, 40.0)  # the block (28 m) is in front of an object on the ground (40 m)
+    assert m.shape == (H, W) and m[y0 + 4:y1 - 4, x0 + 4:x1 - 4].max() == 0 and m[:y0].min() == 1
+    assert tr._mask(0, 29.0) is None  # nothing more than the margin nearer
+    assert PF3D(DCF(DCFParams()), scene, np.random.default_rng(0),
+                dataclasses.replace(PF3DParams(), mask_structure=False))._mask(0, 40.0) is None
