@@ -6,8 +6,8 @@ ATOM/DiMP): ``init(image, box)``; ``score(image, centre, size) -> ScoreMap``
 map cells to image pixels, the best box and a confidence); ``update(image,
 centre, size)`` learns at a position the caller chooses — the particle filters
 override the model's own maximum with their estimate. Each takes an optional
-``mask`` (an image-sized array, 1 where a pixel may be used, 0 where it may
-not): the 3d filter masks the structure that stands in front of the object, so
+``mask`` (an array over the image, at its resolution or a coarser one, 1 where
+a pixel may be used, 0 where it may not): the 3d filter masks the structure that stands in front of the object, so
 an occluder is neither learnt nor matched. A model may declare the
 score-map peak it typically shows on its target (``params.typical_peak``); the
 particle filters' flat-score and reappearance thresholds are fractions of it.
@@ -178,22 +178,26 @@ class DCF:
         self.window = np.outer(np.hanning(n), np.hanning(n)).astype(np.float32)
         self.frames_seen = 0
 
-    def _patch(self, image, centre, side):
+    def _patch(self, image, centre, side, scale=1.0):
+        """The search area resampled to size x size pixels (scale: the array's pixels per image pixel)."""
         n = self.p.size
-        s = side / n
-        M = np.array([[s, 0, centre[0] - side / 2], [0, s, centre[1] - side / 2]], np.float32)
+        s = side / n * scale
+        M = np.array([[s, 0, (centre[0] - side / 2) * scale], [0, s, (centre[1] - side / 2) * scale]], np.float32)
         return cv2.warpAffine(image, M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
 
-    def _usable(self, mask, centre, side):
+    def _mask_patch(self, mask, image, centre, side):
+        """The caller's mask over the search area, size x size (the mask may be coarser than the image)."""
+        return self._patch(np.asarray(mask, np.float32), centre, side, mask.shape[1] / image.shape[1])
+
+    def _usable(self, mask, image, centre, side):
         """(n, n) fraction of each feature cell's pixels the caller's mask allows (1 without a mask)."""
         if mask is None:
             return 1.0
-        m = self._patch(np.asarray(mask, np.float32), centre, side)
-        return cv2.resize(m, (self.n, self.n), interpolation=cv2.INTER_AREA)
+        return cv2.resize(self._mask_patch(mask, image, centre, side), (self.n, self.n), interpolation=cv2.INTER_AREA)
 
     def _feat(self, image, centre, side, mask=None):
-        w = self.window * _inside(image.shape, centre, side, self.n) * self._usable(mask, centre, side)
+        w = self.window * _inside(image.shape, centre, side, self.n) * self._usable(mask, image, centre, side)
         return _rfft2(self._feature_map(self._patch(image, centre, side)) * w)
 
     def _feature_map(self, patch):
@@ -216,7 +220,7 @@ class DCF:
             patch = self._patch(image, self.centre, side)
             inside_px = _inside(image.shape, self.centre, side, self.p.size)  # the patch's pixels within the image
             if mask is not None:  # ... and allowed by the caller's mask
-                inside_px = inside_px * (self._patch(np.asarray(mask, np.float32), self.centre, side) > 0.5)
+                inside_px = inside_px * (self._mask_patch(mask, image, self.centre, side) > 0.5)
             c = (self.p.size / 2 - 0.5, self.p.size / 2 - 0.5)
             for a in self.p.init_rotations:
                 M = cv2.getRotationMatrix2D(c, a, 1.0)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from aatrack_core.geometry import cuboid_corners, project
@@ -32,9 +31,6 @@ class PF2DParams:
     typical peak (its ``typical_peak``: score maps are calibrated differently per model)."""
     cluster_radius_frac: float = 0.6
     """Particles within this fraction of the target size of a cluster seed belong to it."""
-    cluster_min_weight: float = 0.0
-    """Only clusters holding at least this fraction of the heaviest cluster's weight are object clusters; the
-    closest of those to the prediction is taken."""
     likelihood_sigma_frac: float = 0.1
     """Particles are weighted by the score map blurred by this fraction of the target size."""
     likelihood_power: float = 8.0
@@ -73,17 +69,22 @@ class PF3DParams:
     """Score needed near the expected position to accept the object as visible again (fraction of the model's
     typical peak)."""
     cluster_radius_frac: float = 0.6
-    cluster_min_weight: float = 0.0
-    """Only clusters holding at least this fraction of the heaviest cluster's weight are object clusters; the
-    closest of those to the prediction is taken."""
     likelihood_sigma_frac: float = 0.1
     likelihood_power: float = 8.0
     confidence_radius_frac: float = 0.25
     box_from_cuboid: bool = True
     """Report the box of the object's cuboid (its class's size) at the estimate, turned to its heading on the
-    ground, instead of a box of the first frame's shape: cars turn at the ring and their boxes change shape."""
+    ground, instead of a box of the first frame's shape: cars turn at the ring and their boxes change shape. The
+    cuboid's box is scaled by how the first frame's box compared with it (within 0.6-1.6); unscaled, one run: deep
+    0.487 / 0.514 -> 0.487 / 0.513, dcf 0.466 / 0.534 -> 0.470 / 0.527."""
     heading_min_speed_m: float = 0.2
     """The heading follows the particles' mean velocity when it exceeds this (metres per frame); held otherwise."""
+    heading_frames: int = 5
+    """With n > 0 the heading is instead the direction of the estimate's displacement over the last n clear frames
+    (when it exceeds heading_min_speed_m a frame): the particles' mean velocity swung with the noise when a car
+    slowed down, and the cuboid's box turned across it (seq0 object 45, IoU 0.85 -> 0.58 while the car waited).
+    One run (with the structure mask), seq0 / seq1: dcf 0.453 / 0.530 -> 0.466 / 0.534, deep 0.472 / 0.516 ->
+    0.487 / 0.514 (0: the mean velocity with heading_min_speed_m 0.4 gave dcf 0.462 / 0.536, deep 0.480 / 0.520)."""
     box_occluded_fraction: float = 0.3
     """The object is also occluded when this fraction of its predicted box (a 5 x 5 grid of the depth map) lies
     behind structure. The particle rule alone missed cars going behind trees: the score's peak stays on the
@@ -107,7 +108,9 @@ class PF3DParams:
     """Score (fraction of the model's typical peak) a window away from the prediction needs to accept the object.
     Five runs: 0.5 with eight windows gave dcf 0.453 / 0.519 (0.452 / 0.517 at 0.6) but deep 0.466 / 0.501
     against 0.477 / 0.508 at 0.6 with four windows (the deep model's maps are flatter, so a lower bar accepts other
-    cars); two runs, four windows: 0.8 gave dcf 0.436 / 0.505 against 0.441 / 0.512."""
+    cars); two runs, four windows: 0.8 gave dcf 0.436 / 0.505 against 0.441 / 0.512. As a fraction of the object's
+    own score (median over its last ten clear frames) instead, one run: deep 0.487 / 0.514 -> 0.482 / 0.508, dcf
+    0.466 / 0.534 -> 0.469 / 0.534 (left out)."""
     occluded_speed_factor: float = 1.5
     """While occluded, a particle's speed is held within this factor of the clear-frames speed (0: unbounded).
     Unmeasured for 20 frames, the velocity noise spread the cloud over thousands of pixels (seq0 object 7) and the
@@ -154,13 +157,11 @@ def cluster_summary(uv: np.ndarray, w: np.ndarray, cl: list[np.ndarray]) -> list
     return [(np.average(uv[c], axis=0, weights=w[c] + 1e-12), float(w[c].sum())) for c in cl if len(c)]
 
 
-def closest_cluster(X: np.ndarray, w: np.ndarray, cl: list[np.ndarray], target: np.ndarray,
-                    min_weight: float = 0.0) -> np.ndarray:
-    """The cluster (of positions X) whose weighted centre is closest to target, among those holding at least
-    min_weight of the heaviest cluster's weight."""
-    mass = np.array([w[c].sum() for c in cl])
-    keep = [c for c, m in zip(cl, mass) if m >= min_weight * mass.max()] or cl
-    return min(keep, key=lambda c: np.linalg.norm(np.average(X[c], axis=0, weights=w[c]) - target))
+def closest_cluster(X: np.ndarray, w: np.ndarray, cl: list[np.ndarray], target: np.ndarray) -> np.ndarray:
+    """The cluster (of positions X) whose weighted centre is closest to target. Only clusters holding at least a
+    fraction (0.1, 0.3, 0.6) of the heaviest one's weight as candidates: deep 3d one run 0.467 / 0.503 -> 0.469 /
+    0.504 at all three (left out)."""
+    return min(cl, key=lambda c: np.linalg.norm(np.average(X[c], axis=0, weights=w[c]) - target))
 
 
 def typical_peak(model) -> float:
@@ -256,7 +257,7 @@ class PF2D:
             self.X = self.X[j]
             self.w = np.full(n, 1.0 / n)
         cl = clusters(self.X[:, :2], self.w, p.cluster_radius_frac * sz)
-        best = closest_cluster(self.X[:, :2], self.w, cl, pred, p.cluster_min_weight)
+        best = closest_cluster(self.X[:, :2], self.w, cl, pred)
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
         self.size = sm.box[2:]
         conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
@@ -277,6 +278,7 @@ class PF3D:
         self.hz = self.dims[2] / 2
         self.f0, self.box0 = f, np.asarray(box, float)
         self.yaw, self.box_ratio = None, None
+        self.hist: list[tuple[int, np.ndarray]] = []  # (frame, estimate) of the clear frames
         c = np.array([box[0] + box[2] / 2, box[1] + box[3] / 2])
         self.s_prev = self.seq.to_ground(f, c, self.hz)[0]  # s_{-1}
         self.size = np.array(box[2:], float)
@@ -386,7 +388,7 @@ class PF3D:
             self.w = np.full(n, 1.0 / n)
             uv = uv[j]
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
-        best = closest_cluster(self.X[:, :2], self.w, cl, pred, p.cluster_min_weight)
+        best = closest_cluster(self.X[:, :2], self.w, cl, pred)
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
         v = np.average(self.X[best, 2:], axis=0, weights=self.w[best])
         if box_occ < p.freeze_fraction:
@@ -424,19 +426,13 @@ class PF3D:
         return best
 
     def _mask(self, f, z):
-        """Image-sized float32 mask, 0 where the depth map has structure nearer than depth z (less the margin);
-        None when there is none (or masking is off)."""
+        """Mask on the depth grid (float32, a cell per stride x stride pixels), 0 where structure is nearer than
+        depth z less the margin; None when there is none (or masking is off)."""
         if not self.p.mask_structure or not np.isfinite(z):
             return None
         g = self.seq.depth.grid(f)
         front = g["structure"] & g["valid"] & (g["depth"] < z - self.p.occlusion_margin_m)
-        if not front.any():
-            return None
-        s = g["stride"]
-        W, H = self.seq.size
-        m = cv2.resize((~front).astype(np.float32), (front.shape[1] * s, front.shape[0] * s),
-                       interpolation=cv2.INTER_NEAREST)
-        return np.ascontiguousarray(m[:H, :W])
+        return (~front).astype(np.float32) if front.any() else None
 
     def _box_hidden(self, f, uv, z, size, n=5):
         """Fraction of the object's box (a grid of n x n points) behind structure nearer than the object."""
@@ -457,6 +453,8 @@ class PF3D:
         else:  # hidden or partly hidden: nothing learnt, and half the confidence reported
             conf *= 0.5
         box_size = self._cuboid_size(f, xy) if self.p.box_from_cuboid else None
+        if not occluded:
+            self.hist = [(g, q) for g, q in self.hist if f - g < max(self.p.heading_frames, 1)] + [(f, np.array(xy, float))]
         if box_size is None:
             box_size = size
         return np.r_[uv[0] - box_size / 2, box_size], conf, {"score": sm, "particles": particles,
@@ -471,7 +469,13 @@ class PF3D:
     def _cuboid_size(self, f, xy):
         """Width and height of the cuboid's image box at xy, turned to the particles' heading and scaled by how
         the first frame's box compared with it; None until a heading is known."""
-        if self.X is not None:
+        if self.p.heading_frames > 0:
+            old = [(g, q) for g, q in self.hist if f - g <= self.p.heading_frames]
+            if old:
+                d = np.asarray(xy, float) - old[0][1]
+                if np.linalg.norm(d) > self.p.heading_min_speed_m * (f - old[0][0]):
+                    self.yaw = float(np.arctan2(d[1], d[0]))
+        elif self.X is not None:
             v = np.average(self.X[:, 2:], axis=0, weights=self.w)
             if np.linalg.norm(v) > self.p.heading_min_speed_m:
                 self.yaw = float(np.arctan2(v[1], v[0]))

@@ -151,7 +151,9 @@ def test_the_filter_masks_only_structure_in_front_of_the_object():
     tr = PF3D(DCF(DCFParams()), scene, np.random.default_rng(0))
     x0, y0, x1, y1 = BLOCK
     m = tr._mask(0, 40.0)  # the block (28 m) is in front of an object on the ground (40 m)
-    assert m.shape == (H, W) and m[y0 + 4:y1 - 4, x0 + 4:x1 - 4].max() == 0 and m[:y0].min() == 1
+    s = 4  # the depth grid's stride
+    assert m.shape == (H // s, W // s) and m[(y0 + 4) // s:(y1 - 4) // s, (x0 + 4) // s:(x1 - 4) // s].max() == 0
+    assert m[:y0 // s].min() == 1
     assert tr._mask(0, 29.0) is None  # nothing more than the margin nearer
     assert PF3D(DCF(DCFParams()), scene, np.random.default_rng(0),
                 dataclasses.replace(PF3DParams(), mask_structure=False))._mask(0, 40.0) is None
