@@ -157,3 +157,23 @@ def test_the_filter_masks_only_structure_in_front_of_the_object():
     assert tr._mask(0, 29.0) is None  # nothing more than the margin nearer
     assert PF3D(DCF(DCFParams()), scene, np.random.default_rng(0),
                 dataclasses.replace(PF3DParams(), mask_structure=False))._mask(0, 40.0) is None
+
+
+def test_the_box_keeps_its_heading_while_the_target_waits():
+    """Right at 15 px a frame, then standing still for 15 frames: the box (the cuboid turned to the heading) stays
+    as wide as it is high. The particles' mean velocity, the heading before, swings with the noise at a stop."""
+    path = [(60.0 + 15 * min(k, 8), 380.0) for k in range(24)]
+    scene = _Scene(path)
+
+    def narrowest(params):
+        out = []
+        for seed in range(5):
+            tr = PF3D(DCF(DCFParams()), scene, np.random.default_rng(seed), params)
+            c = scene.path[0]
+            tr.init(0, (c[0] - R_TARGET, c[1] - R_TARGET, 2 * R_TARGET, 2 * R_TARGET), 1)
+            boxes = [tr.step(f)[0] for f in range(1, len(path))]
+            out.append(min(b[2] / b[3] for b in boxes[3:]))
+        return out
+
+    assert min(narrowest(PF3DParams())) > 0.85
+    assert min(narrowest(dataclasses.replace(PF3DParams(), heading_frames=0))) < 0.7
