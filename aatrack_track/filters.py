@@ -104,8 +104,10 @@ class PF3DParams:
     0.514."""
     redetect_radius_frac: float = 1.2
     """Particles within this fraction of the target size of a window's centre are covered by that window."""
-    redetect_score: float = 0.6
+    redetect_score: float = 0.8
     """Score (fraction of the model's typical peak) a window away from the prediction needs to accept the object.
+    With the structure mask (trees no longer match), one run against 0.6: dcf 0.466 / 0.534 -> 0.475 / 0.528, deep
+    0.487 / 0.514 -> 0.486 / 0.524 (1.0: 0.484 / 0.526). Before the mask:
     Five runs: 0.5 with eight windows gave dcf 0.453 / 0.519 (0.452 / 0.517 at 0.6) but deep 0.466 / 0.501
     against 0.477 / 0.508 at 0.6 with four windows (the deep model's maps are flatter, so a lower bar accepts other
     cars); two runs, four windows: 0.8 gave dcf 0.436 / 0.505 against 0.441 / 0.512. As a fraction of the object's
