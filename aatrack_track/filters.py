@@ -85,13 +85,16 @@ class PF3DParams:
     slowed down, and the cuboid's box turned across it (seq0 object 45, IoU 0.85 -> 0.58 while the car waited).
     One run (with the structure mask), seq0 / seq1: dcf 0.453 / 0.530 -> 0.466 / 0.534, deep 0.472 / 0.516 ->
     0.487 / 0.514 (0: the mean velocity with heading_min_speed_m 0.4 gave dcf 0.462 / 0.536, deep 0.480 / 0.520)."""
-    box_occluded_fraction: float = 0.3
+    box_occluded_fraction: float = 0.5
     """The object is also occluded when this fraction of its predicted box (a 5 x 5 grid of the depth map) lies
     behind structure. The particle rule alone missed cars going behind trees: the score's peak stays on the
     visible part and then on the tree's edge, so the cluster never gets behind the structure (seq1 object 8: the
-    filter sat on the edge with rising confidence while the car went on). With it, this freeze and the velocity
-    memory (one run, dcf seq0 / seq1): 0.405 / 0.482 -> 0.406 / 0.497; at 0.1 / 0.2 (this and the freeze)
-    0.411 / 0.484 and 0.411 / 0.479; two runs at 0.4: 0.441 / 0.512 -> 0.442 / 0.520."""
+    filter sat on the edge with rising confidence while the car went on). Before the structure mask, with this at
+    0.3, the freeze and the velocity memory (one run, dcf seq0 / seq1): 0.405 / 0.482 -> 0.406 / 0.497; at 0.1 /
+    0.2 (this and the freeze) 0.411 / 0.484 and 0.411 / 0.479; two runs at 0.4: 0.441 / 0.512 -> 0.442 / 0.520.
+    With the mask (the visible part is matched without the occluder), one run against 0.3: 0.4 gave dcf 0.475 /
+    0.528 -> 0.468 / 0.532, deep 0.486 / 0.524 -> 0.486 / 0.535; 0.5 dcf 0.473 / 0.521, deep 0.498 / 0.536; 0.7
+    deep 0.491 / 0.519."""
     freeze_fraction: float = 0.1
     """No appearance update while this fraction of the estimated box lies behind structure (the model would learn
     the occluder); the frame's confidence is halved, as for a hidden object."""
