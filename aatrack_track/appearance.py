@@ -194,6 +194,11 @@ class DCF:
         """(n, n) fraction of each feature cell's pixels the caller's mask allows (1 without a mask)."""
         if mask is None:
             return 1.0
+        k = mask.shape[1] / image.shape[1]  # the search area's cells of the mask: all usable is the common case
+        c0, r0 = max(int((centre[0] - side / 2) * k) - 1, 0), max(int((centre[1] - side / 2) * k) - 1, 0)
+        c1, r1 = int((centre[0] + side / 2) * k) + 2, int((centre[1] + side / 2) * k) + 2
+        if c1 <= c0 or r1 <= r0 or mask[r0:r1, c0:c1].min(initial=1.0) >= 1.0:
+            return 1.0
         return cv2.resize(self._mask_patch(mask, image, centre, side), (self.n, self.n), interpolation=cv2.INTER_AREA)
 
     def _feat(self, image, centre, side, mask=None):

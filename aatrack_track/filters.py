@@ -435,9 +435,14 @@ class PF3D:
         depth z less the margin; None when there is none (or masking is off)."""
         if not self.p.mask_structure or not np.isfinite(z):
             return None
-        g = self.seq.depth.grid(f)
-        front = g["structure"] & g["valid"] & (g["depth"] < z - self.p.occlusion_margin_m)
-        return (~front).astype(np.float32) if front.any() else None
+        if getattr(self, "_sd", (None,))[0] != f:  # the frame's structure depth, once per frame
+            g = self.seq.depth.grid(f)
+            sd = np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32)
+            self._sd = (f, sd, float(sd.min()))
+        _, sd, nearest = self._sd
+        if nearest >= z - self.p.occlusion_margin_m:
+            return None
+        return (sd >= z - self.p.occlusion_margin_m).astype(np.float32)
 
     def _box_hidden(self, f, uv, z, size, n=5):
         """Fraction of the object's box (a grid of n x n points) behind structure nearer than the object."""
