@@ -7,10 +7,11 @@ map cells to image pixels, the best box and a confidence); ``update(image,
 centre, size)`` learns at a position the caller chooses — the particle filters
 override the model's own maximum with their estimate. Each takes an optional
 ``mask`` (an array over the image, at its resolution or a coarser one, 1 where
-a pixel may be used, 0 where it may not): the 3d filter masks the structure that stands in front of the object, so
-an occluder is neither learnt nor matched. A model may declare the
-score-map peak it typically shows on its target (``params.typical_peak``); the
-particle filters' flat-score and reappearance thresholds are fractions of it.
+a pixel may be used, 0 where it may not): the 3d filter masks the structure
+that stands in front of the object, so an occluder is neither learnt nor
+matched. A model may declare the score-map peak it typically shows on its
+target (``params.typical_peak``); the particle filters' flat-score and
+reappearance thresholds are fractions of it.
 """
 
 from __future__ import annotations

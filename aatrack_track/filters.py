@@ -78,7 +78,7 @@ class PF3DParams:
     cuboid's box is scaled by how the first frame's box compared with it (within 0.6-1.6); unscaled, one run: deep
     0.487 / 0.514 -> 0.487 / 0.513, dcf 0.466 / 0.534 -> 0.470 / 0.527."""
     heading_min_speed_m: float = 0.2
-    """The heading follows the particles' mean velocity when it exceeds this (metres per frame); held otherwise."""
+    """The heading follows the object's motion when its speed exceeds this (metres per frame); held otherwise."""
     heading_frames: int = 5
     """With n > 0 the heading is instead the direction of the estimate's displacement over the last n clear frames
     (when it exceeds heading_min_speed_m a frame): the particles' mean velocity swung with the noise when a car
@@ -277,6 +277,7 @@ class PF3D:
 
     def __init__(self, model, seq, rng, params: PF3DParams = PF3DParams()):
         self.m, self.seq, self.rng, self.p = model, seq, rng, params
+        self._sd = (None, None, np.inf)  # (frame, structure depth grid, its nearest value), for the masks
 
     def init(self, f, box, class_id: int = 1):
         self.dims = CLASS_DIMS.get(class_id, CLASS_DIMS[1])
@@ -435,7 +436,7 @@ class PF3D:
         depth z less the margin; None when there is none (or masking is off)."""
         if not self.p.mask_structure or not np.isfinite(z):
             return None
-        if getattr(self, "_sd", (None,))[0] != f:  # the frame's structure depth, once per frame
+        if self._sd[0] != f:  # the frame's structure depth, once per frame
             g = self.seq.depth.grid(f)
             sd = np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32)
             self._sd = (f, sd, float(sd.min()))
@@ -464,7 +465,8 @@ class PF3D:
             conf *= 0.5
         box_size = self._cuboid_size(f, xy) if self.p.box_from_cuboid else None
         if not occluded:
-            self.hist = [(g, q) for g, q in self.hist if f - g < max(self.p.heading_frames, 1)] + [(f, np.array(xy, float))]
+            keep = max(self.p.heading_frames, 1)
+            self.hist = [(g, q) for g, q in self.hist if f - g < keep] + [(f, np.array(xy, float))]
         if box_size is None:
             box_size = size
         return np.r_[uv[0] - box_size / 2, box_size], conf, {"score": sm, "particles": particles,
@@ -477,7 +479,7 @@ class PF3D:
         return uv.max(0) - uv.min(0)
 
     def _cuboid_size(self, f, xy):
-        """Width and height of the cuboid's image box at xy, turned to the particles' heading and scaled by how
+        """Width and height of the cuboid's image box at xy, turned to the object's heading and scaled by how
         the first frame's box compared with it; None until a heading is known."""
         if self.p.heading_frames > 0:
             old = [(g, q) for g, q in self.hist if f - g <= self.p.heading_frames]
