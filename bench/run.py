@@ -170,10 +170,8 @@ def depth_bake() -> dict:
     p.run(until="depth")
     lay = p.layout
     poses = schema.read_parquet(lay.poses, "poses").to_pydict()
-    pts = schema.read_parquet(lay.points, "points", columns=["xyz", "status"]).to_pydict()
-    xyz = np.array(pts["xyz"])[np.array(pts["status"]) == "kept"]
     cfg = depth.Config()
-    V, F, _ = depth.structure_mesh(xyz, cfg)
+    V, F, _ = depth.structure_mesh(*depth.structure_points(lay, cfg), cfg)
     reg = [i for i, r in enumerate(poses["registered"]) if r][:60]
     out = {}
     for w, h in ((960, 540), (1920, 1080)):

@@ -1,9 +1,9 @@
 """Depth maps of the tiny sequence against its true depth (limits: the issue's; tiny measured 0.32 % ground AbsRel,
-90 % of structure pixels marked nearer, 1.5 % of pure-ground pixels marked structure)."""
+90 % of structure pixels marked nearer, 1.8 % of pure-ground pixels marked structure)."""
 
 import numpy as np
 
-from aatrack_build import quality
+from aatrack_build import depth, quality
 from aatrack_core import schema
 from aatrack_core.depth import DepthMaps, ground_depth
 
@@ -44,3 +44,30 @@ def test_depth_for_every_registered_frame_and_exact_ground(tiny_build):
         assert np.all(z[cells] < ground_depth(K, R, t, uv[cells]) + 1e-3)
     # outside the image: unknown
     assert np.isnan(dm.at(f, np.array([[-5.0, 10.0], [W * s + 3.0, 10.0]]))).all()
+
+
+def _cap(centre, n, seed=0):
+    """n points on the upper half of a 1.5 m sphere (what SfM sees of a canopy from above)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d[:, 2] = np.abs(d[:, 2])
+    return np.asarray(centre) + 1.5 * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _reach(V, centre):
+    return float(np.linalg.norm(V - np.asarray(centre), axis=1).max())
+
+
+def test_sparse_high_pieces_grow_and_the_others_shrink():
+    cfg = depth.Config()
+    for n, z, err, grows in ((30, 6.0, 0.5, True),    # a canopy seen in part: grown
+                             (300, 6.0, 0.5, False),  # a canopy seen well: its outermost (noisiest) points shrunk
+                             (30, 2.6, 0.5, False),   # within vehicle height: a waiting vehicle must not grow
+                             (30, 6.0, 1.5, False)):  # badly fitting points: shrunk
+        c = (0.0, 0.0, z)
+        P = _cap(c, n)
+        P = P[P[:, 2] > cfg.min_height_m]
+        V, F, k = depth.structure_mesh(P, np.full(len(P), err), cfg)
+        assert k == 1 and len(F)
+        reach, pts = _reach(V, P.mean(0)), _reach(P, P.mean(0))
+        assert (reach > pts + 0.2) if grows else (reach < pts - 0.2), (n, z, err, reach, pts)
