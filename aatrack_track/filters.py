@@ -52,6 +52,13 @@ class PF3DParams:
     0.4 / 0.2 gave dcf 0.457 / 0.520, deep 0.486 / 0.527; 0.3 / 0.15 deep seq1 0.520."""
     vel_noise_m: float = 0.2
     """Gaussian noise on the ground velocity per frame (metres per frame)."""
+    init_vel_spread_m: float = 0.3
+    """Gaussian spread of the particles' first velocities around the one measured from the first two frames
+    (metres per frame): that measurement is one score map's localisation error over one frame, and with every
+    particle on it the filter lagged cars pulling away or driving fast from the start until the appearance model
+    learnt the road behind them (seq1 object 14, deep: the first velocity 0.4 m a frame against 1.1, three runs
+    of five lost it at once). One run, seq0 / seq1: deep 0.486 / 0.517 -> 0.485 / 0.552 (0.6: 0.491 / 0.546,
+    1.0: 0.481 / 0.548), dcf 0.461 / 0.531 -> 0.480 / 0.542 (0.6: 0.477 / 0.540)."""
     redistribute: float = 0.1
     neff_frac: float = 0.5
     occlusion_margin_m: float = 2.0
@@ -323,6 +330,8 @@ class PF3D:
             j = stratified_resample(w, rng)
             s0 = G[j].mean(0)
             self.X = np.column_stack([G[j], np.tile(s0 - self.s_prev, (n, 1))])
+            if p.init_vel_spread_m:
+                self.X[:, 2:] += rng.normal(0, p.init_vel_spread_m, (n, 2))
             self.w = np.full(n, 1.0 / n)
             self.est = s0
             return self._output(f, sm, s0, False)

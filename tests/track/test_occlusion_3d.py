@@ -177,3 +177,18 @@ def test_the_box_keeps_its_heading_while_the_target_waits():
 
     assert min(narrowest(PF3DParams())) > 0.85
     assert min(narrowest(dataclasses.replace(PF3DParams(), heading_frames=0))) < 0.7
+
+
+def test_a_car_pulling_away_from_standstill_is_held():
+    """At rest over the first two frames, then 6 px (0.4 m) a frame faster every frame: the first velocity is
+    zero, so only particles started with other velocities keep up (without the spread three seeds of five lose
+    it)."""
+    path, u, sp = [], 40.0, 0.0
+    for _ in range(20):
+        path.append((u, 400.0))
+        u, sp = u + sp, min(sp + 6.0, 40.0)
+    scene = _Scene(path)
+    for seed in range(5):
+        out = _track(scene, seed=seed)
+        err = [np.linalg.norm(c - scene.path[f]) for f, c, _, _ in out]
+        assert np.median(err[-8:]) < R_TARGET / 2, (seed, err)
