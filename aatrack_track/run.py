@@ -16,7 +16,7 @@ from aatrack_core.fsutil import atomic_write_text
 from aatrack_core.ui import progress
 
 from .appearance import APPEARANCE
-from .evaluate import curves, f_max, start_index, vot_lt
+from .evaluate import clip_box, curves, f_max, start_index, vot_lt
 from .filters import VARIANTS
 from .sequence import Sequence
 
@@ -64,7 +64,7 @@ def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: i
     pred, conf, dbg = [], [], []
     for f in fr[1:]:
         b, c, d = tr.step(int(f))
-        pred.append(b)
+        pred.append(clip_box(b, seq.size))  # what can be seen of the box, as the ground truth's boxes
         conf.append(c)
         if keep_debug:
             dbg.append(d)

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from aatrack_track.evaluate import f_max, start_index  # noqa: E402  (numpy only)
+from aatrack_track.evaluate import clip_box, f_max, start_index  # noqa: E402  (numpy only)
 
 
 def main(seqs: list[str]) -> dict:
@@ -52,7 +52,7 @@ def main(seqs: list[str]) -> dict:
                     ok, b = t.update(cache[f])  # decode excluded: frames are decoded once, above
                     secs += time.perf_counter() - t0
                     steps += 1
-                    pred.append(b if ok else (0, 0, 0, 0))
+                    pred.append(clip_box(b, size) if ok else (0, 0, 0, 0))  # clipped, as `aatrack track` does
                     conf.append(1.0 if ok else 0.0)
                 fms.append(f_max(boxes[1:], present[1:], np.array(pred, float), np.array(conf)))
             out[f"{name}_{peer}"] = {"f_final": round(float(np.mean(fms)), 4), "std": round(float(np.std(fms)), 4),

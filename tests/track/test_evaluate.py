@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from aatrack_track.evaluate import curves, f_max, iou, vot_lt
+from aatrack_track.evaluate import clip_box, curves, f_max, iou, vot_lt
 
 GT = np.array([[0, 0, 10, 10], [0, 0, 10, 10], [0, 0, 10, 10]], float)
 PRESENT = np.array([True, True, False])  # frame 2: the object is occluded, G_t is empty
@@ -14,6 +14,13 @@ CONF = np.array([0.9, 0.2, 0.8])
 def test_iou():
     assert iou(GT[:2], PRED[:2]) == pytest.approx([1.0, 0.5])
     assert iou(np.array([[0, 0, 1, 1]]), np.array([[5, 5, 1, 1]]))[0] == 0
+
+
+def test_boxes_are_clipped_to_the_image():
+    np.testing.assert_allclose(clip_box([-10, 500, 40, 80], (960, 540)), [0, 500, 30, 40])
+    np.testing.assert_allclose(clip_box([950, -5, 20, 20], (960, 540)), [950, 0, 10, 15])
+    np.testing.assert_allclose(clip_box([100, 100, 50, 60], (960, 540)), [100, 100, 50, 60])
+    assert clip_box([1000, 100, 50, 60], (960, 540))[2] == 0  # wholly outside: no area
 
 
 def test_paper_protocol_by_hand():
