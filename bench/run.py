@@ -207,7 +207,7 @@ def depth_bake() -> dict:
 def tracker_speed() -> dict:
     """Tracker steps per second per variant and appearance model on BENCH_SEQ (frames and depth grids decoded
     beforehand, so decode excluded; 'decode included' adds the measured JPEG and depth decode time per frame),
-    one process."""
+    one process, median of three rounds."""
     import cv2
     import numpy as np
 
@@ -230,16 +230,21 @@ def tracker_speed() -> dict:
         seq.image(f)
     decode += depth_decode
     out = {"decode_ms_per_frame": round(1000 * decode, 2), "of_which_depth_ms": round(1000 * depth_decode, 2)}
-    for app in ("dcf", "deep"):
-        for v in ("original", "2d", "3d"):
-            n, t = 0, 0.0
-            for o in objs:
-                t0 = time.perf_counter()
-                r = track_object(seq, o, v, app, 0)
-                t += time.perf_counter() - t0
-                n += len(r["frames"])
-            out[f"{app}_{v}_steps_per_s"] = round(n / t, 1)
-            out[f"{app}_{v}_steps_per_s_decode_included"] = round(n / (t + n * decode), 1)
+    rates: dict[tuple[str, str], list[tuple[int, float]]] = {}
+    for _ in range(3):  # rounds over every variant side by side; the median round is reported (the machine is shared)
+        for app in ("dcf", "deep"):
+            for v in ("original", "2d", "3d"):
+                n, t = 0, 0.0
+                for o in objs:
+                    t0 = time.perf_counter()
+                    r = track_object(seq, o, v, app, 0)
+                    t += time.perf_counter() - t0
+                    n += len(r["frames"])
+                rates.setdefault((app, v), []).append((n, t))
+    for (app, v), runs in rates.items():
+        n, t = sorted(runs, key=lambda r: r[1])[len(runs) // 2]
+        out[f"{app}_{v}_steps_per_s"] = round(n / t, 1)
+        out[f"{app}_{v}_steps_per_s_decode_included"] = round(n / (t + n * decode), 1)
     return out
 
 
