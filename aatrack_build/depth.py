@@ -79,7 +79,7 @@ def outputs(layout: Layout) -> list[Path]:
     return [layout.depth]
 
 
-def structure_mesh(xyz: np.ndarray, error: np.ndarray | None, cfg: Config) -> tuple[np.ndarray, np.ndarray, int]:
+def structure_mesh(xyz: np.ndarray, error: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, int]:
     """Solid surfaces for the structure above the ground: one convex hull per DBSCAN cluster of above-ground points.
 
     Tree canopies and buildings are close to convex, so a hull makes a canopy solid where the sparse cloud
@@ -93,7 +93,7 @@ def structure_mesh(xyz: np.ndarray, error: np.ndarray | None, cfg: Config) -> tu
 
     above = xyz[:, 2] > cfg.min_height_m
     S = xyz[above]
-    err = np.asarray(error)[above] if error is not None else np.full(len(S), np.inf)
+    err = np.asarray(error)[above]
     if len(S) < 4:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(S))

@@ -102,7 +102,6 @@ class ScoreMap:
 
 
 @lru_cache(maxsize=8)
-@lru_cache(maxsize=16)
 def _cell_index(h: int, w: int, cell: int) -> np.ndarray:
     """Flat index of each pixel's cell (row-major over the n x n cells of the square patch); cached, read-only."""
     n = h // cell
