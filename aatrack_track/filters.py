@@ -84,6 +84,13 @@ class PF3DParams:
     ground, instead of a box of the first frame's shape: cars turn at the ring and their boxes change shape. The
     cuboid's box is scaled by how the first frame's box compared with it (within 0.6-1.6); unscaled, one run: deep
     0.487 / 0.514 -> 0.487 / 0.513, dcf 0.466 / 0.534 -> 0.470 / 0.527."""
+    box_model_share: float = 0.25
+    """The reported box's size is this share of the appearance model's size (its scale estimate carried at the
+    estimate's depth) and the rest the cuboid's box: the class's cuboid is a fixed guess at the car's shape, its
+    heading lags a turn, and the model's scale is a noisy measurement of the car itself. It changes the reported
+    box only (nothing the filter or the model use), so it was measured on the same five runs' frames, seq0 / seq1:
+    cuboid alone deep 0.497 / 0.557, dcf 0.486 / 0.556; 0.25 deep 0.501 / 0.561, dcf 0.487 / 0.558; 0.5 deep
+    0.500 / 0.558, dcf 0.484 / 0.554; the model's size alone deep 0.476 / 0.538, dcf 0.461 / 0.535."""
     heading_min_speed_m: float = 0.2
     """The heading follows the object's motion when its speed exceeds this (metres per frame); held otherwise."""
     heading_frames: int = 5
@@ -478,6 +485,8 @@ class PF3D:
             self.hist = [(g, q) for g, q in self.hist if f - g < keep] + [(f, np.array(xy, float))]
         if box_size is None:
             box_size = size
+        elif self.p.box_model_share:
+            box_size = self.p.box_model_share * size + (1 - self.p.box_model_share) * box_size
         return np.r_[uv[0] - box_size / 2, box_size], conf, {"score": sm, "particles": particles,
                                                              "clusters": clusters or [], "occluded": occluded}
 

@@ -175,8 +175,10 @@ def test_the_box_keeps_its_heading_while_the_target_waits():
             out.append(min(b[2] / b[3] for b in boxes[3:]))
         return out
 
+    cuboid_only = dataclasses.replace(PF3DParams(), box_model_share=0.0)  # the heading's part of the box alone
+    assert min(narrowest(cuboid_only)) > 0.85
+    assert min(narrowest(dataclasses.replace(cuboid_only, heading_frames=0))) < 0.7
     assert min(narrowest(PF3DParams())) > 0.85
-    assert min(narrowest(dataclasses.replace(PF3DParams(), heading_frames=0))) < 0.7
 
 
 def test_a_car_pulling_away_from_standstill_is_held():
@@ -192,3 +194,24 @@ def test_a_car_pulling_away_from_standstill_is_held():
         out = _track(scene, seed=seed)
         err = [np.linalg.norm(c - scene.path[f]) for f, c, _, _ in out]
         assert np.median(err[-8:]) < R_TARGET / 2, (seed, err)
+
+
+def test_the_box_share_changes_the_reported_box_only():
+    """The reported box's size blends the cuboid's box with the appearance model's size; the filter's estimate and
+    what the model learns do not depend on the blend (same seed: same centres, sizes linear in the share)."""
+    path = [(60.0 + 12 * k, 380.0) for k in range(14)]
+    scene = _Scene(path)
+
+    def boxes(share):
+        tr = PF3D(DCF(DCFParams()), scene, np.random.default_rng(1), dataclasses.replace(PF3DParams(),
+                                                                                         box_model_share=share))
+        c = scene.path[0]
+        tr.init(0, (c[0] - R_TARGET, c[1] - R_TARGET, 2 * R_TARGET, 2 * R_TARGET), 1)
+        return np.array([tr.step(f)[0] for f in range(1, len(path))])
+
+    cuboid, model, mixed = boxes(0.0), boxes(1.0), boxes(0.25)
+    centre = lambda b: b[:, :2] + b[:, 2:] / 2  # noqa: E731
+    np.testing.assert_allclose(centre(mixed), centre(cuboid), atol=1e-6)
+    np.testing.assert_allclose(centre(model), centre(cuboid), atol=1e-6)
+    np.testing.assert_allclose(mixed[:, 2:], 0.25 * model[:, 2:] + 0.75 * cuboid[:, 2:], atol=1e-6)
+    assert np.abs(model[:, 2:] - cuboid[:, 2:]).max() > 2  # the two sizes differ, so the blend is seen
