@@ -209,8 +209,10 @@ def test_the_box_share_changes_the_reported_box_only():
         tr.init(0, (c[0] - R_TARGET, c[1] - R_TARGET, 2 * R_TARGET, 2 * R_TARGET), 1)
         return np.array([tr.step(f)[0] for f in range(1, len(path))])
 
+    def centre(b):
+        return b[:, :2] + b[:, 2:] / 2
+
     cuboid, model, mixed = boxes(0.0), boxes(1.0), boxes(0.25)
-    centre = lambda b: b[:, :2] + b[:, 2:] / 2  # noqa: E731
     np.testing.assert_allclose(centre(mixed), centre(cuboid), atol=1e-6)
     np.testing.assert_allclose(centre(model), centre(cuboid), atol=1e-6)
     np.testing.assert_allclose(mixed[:, 2:], 0.25 * model[:, 2:] + 0.75 * cuboid[:, 2:], atol=1e-6)
