@@ -22,7 +22,7 @@ from aatrack_core.geometry import qvec_to_rotmat, rotmat_to_qvec
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info
 
-CODE = ("aatrack_build.colmap", "aatrack_core.o3d")
+CODE = ("aatrack_build.colmap", "aatrack_build.vehicle_mask", "aatrack_core.o3d")
 EARTH_R = 6378137.0
 
 
@@ -43,11 +43,13 @@ class Config:
     """Fail when fewer points than this fraction support the ground plane."""
     max_gps_residual_m: float = 15.0
     """Fail when camera centres and GPS disagree by more than this (RMS) after the fit."""
-    transient_s: float = 6.0
-    """Points above the ground seen over less than this many seconds are dropped as transient (vehicles that
-    stopped for a while get triangulated; trees and buildings stay in view much longer). Capped at half the
-    sequence's duration."""
-    transient_min_height_m: float = 0.5
+    vehicle_share: float = 0.5
+    """A point observed inside (dilated) detection boxes in more than this share of its observations is a vehicle
+    the extraction masks missed (a box the detector did not give in some frames), not static structure. Half: the
+    majority of the images that made the point say what it is; no rule depends on how long a point was in view."""
+    vehicle_margin_frac: float = 0.1
+    """Box dilation for that test, as for the SfM masks (``vehicle_mask.Margin``) ..."""
+    vehicle_margin_px: float = 4.0
     seed: int = 0
 
 
@@ -104,8 +106,9 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     h_med = float(np.median(h0))
 
     status = np.array(["kept"] * len(xyz), dtype=object)
+    status[_in_vehicle_boxes(rec, pts["point_id"], frames, layout, cfg)] = "vehicle"
     dcam, _ = cKDTree(C).query(xyz)
-    status[dcam < cfg.near_camera_frac * h_med] = "near_camera"
+    status[(status == "kept") & (dcam < cfg.near_camera_frac * h_med)] = "near_camera"
     live = status == "kept"
     st = statistical_mask(xyz[live], cfg.neighbours, cfg.sigma_k)
     idx = np.flatnonzero(live)
@@ -165,10 +168,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     sim3[:3, :3] = s * R
     sim3[:3, 3] = t
     xyz_g = s * xyz @ R.T + t
-    min_span = min(cfg.transient_s * m.sample_rate_hz, 0.5 * len(frames["frame"]))
-    transient = (status == "kept") & (s * height_sfm > cfg.transient_min_height_m) & (pts["frame_span"] < min_span)
-    status[transient] = "transient"
-    counts = {k: int((status == k).sum()) for k in ("kept", "near_camera", "statistical", "below_ground", "transient")}
+    counts = {k: int((status == k).sum()) for k in ("kept", "vehicle", "near_camera", "statistical", "below_ground")}
 
     schema.write_parquet({
         "point_id": pts["point_id"], "xyz_sfm": xyz, "xyz": xyz_g, "height_m": s * height_sfm,
@@ -196,10 +196,26 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "sim3": sim3.tolist(), "geo_reference": {"latitude": lat0, "longitude": lon0},
         "gps_residual_rms_m": gps_res, "altitude_residual_rms_m": alt_res, "counts": counts,
     }, "ground_plane", layout.ground_plane)
-    info(f"  points kept {counts['kept']}, near camera {counts['near_camera']}, statistical {counts['statistical']}, "
-         f"below ground {counts['below_ground']}, transient {counts['transient']}; plane inliers {100 * ratio:.1f} %; scale {s:.4f} m/unit "
+    info(f"  points kept {counts['kept']}, vehicle {counts['vehicle']}, near camera {counts['near_camera']}, "
+         f"statistical {counts['statistical']}, below ground {counts['below_ground']}; plane inliers {100 * ratio:.1f} %; scale {s:.4f} m/unit "
          f"(GPS {scale_gps:.4f}); GPS residual {gps_res:.2f} m")
     return layout.ground_plane
+
+
+def _in_vehicle_boxes(rec, point_ids: np.ndarray, frames: dict, layout: Layout, cfg: Config) -> np.ndarray:
+    """True for points seen inside dilated detection boxes in more than ``cfg.vehicle_share`` of their observations."""
+    from . import colmap, vehicle_mask
+
+    W, H = frames["width"][0], frames["height"][0]
+    boxes = vehicle_mask.boxes_by_frame(layout.detections, len(frames["frame"]),
+                                        vehicle_mask.Margin(cfg.vehicle_margin_frac, cfg.vehicle_margin_px), W, H)
+    obs = colmap.observations(rec, point_ids)
+    index = {n: i for i, n in enumerate(frames["image_name"])}
+    frame = np.array([index[n] for n in obs["image_name"]], int)
+    hit = vehicle_mask.inside(boxes, frame, obs["xy"])
+    n_obs = np.bincount(obs["row"], minlength=len(point_ids))
+    n_hit = np.bincount(obs["row"], weights=hit, minlength=len(point_ids))
+    return n_hit > cfg.vehicle_share * np.maximum(n_obs, 1)
 
 
 def _write_ply(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:

@@ -27,10 +27,12 @@ def log_to(folder: Path):
         pycolmap.logging.logtostderr, pycolmap.logging.alsologtostderr, pycolmap.logging.minloglevel = old
 
 
-def _reader(camera_model: str, camera_params: list[float]) -> pycolmap.ImageReaderOptions:
+def _reader(camera_model: str, camera_params: list[float], mask_dir: Path | None = None) -> pycolmap.ImageReaderOptions:
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     reader.camera_params = ",".join(f"{p:.6f}" for p in camera_params)
+    if mask_dir is not None:
+        reader.mask_path = str(mask_dir)  # for image NAME COLMAP reads mask_dir/NAME.png; black: no features
     return reader
 
 
@@ -47,9 +49,9 @@ def import_images(db: Path, image_dir: Path, names: list[str], camera_model: str
 
 
 def extract(db: Path, image_dir: Path, names: list[str], camera_model: str, camera_params: list[float],
-            max_features: int, threads: int, first_octave: int = -1) -> None:
-    """SIFT on the CPU for images already in the database (see import_images)."""
-    reader = _reader(camera_model, camera_params)
+            max_features: int, threads: int, first_octave: int = -1, mask_dir: Path | None = None) -> None:
+    """SIFT on the CPU for images already in the database (see import_images); ``mask_dir`` holds per-image masks."""
+    reader = _reader(camera_model, camera_params, mask_dir)
     ex = pycolmap.FeatureExtractionOptions()
     ex.num_threads = threads
     ex.use_gpu = False
@@ -182,6 +184,20 @@ def points(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
         # image ids follow frame order (images are imported in frame order), so this is a span in frames
         "frame_span": np.array([_span(p) for p in P], np.int32),
     }
+
+
+def observations(rec: pycolmap.Reconstruction, point_ids: np.ndarray) -> dict[str, np.ndarray]:
+    """Every observation of the given points: the point's row in ``point_ids``, the image's name and the pixel."""
+    row, name, xy = [], [], []
+    names = {iid: im.name for iid, im in rec.images.items()}
+    p2d = {iid: im.points2D for iid, im in rec.images.items()}
+    for k, pid in enumerate(point_ids):
+        for el in rec.points3D[int(pid)].track.elements:
+            row.append(k)
+            name.append(names[el.image_id])
+            xy.append(p2d[el.image_id][el.point2D_idx].xy)
+    return {"row": np.asarray(row, np.int64), "image_name": np.asarray(name, object),
+            "xy": np.asarray(xy, float).reshape(-1, 2)}
 
 
 def _span(p) -> int:

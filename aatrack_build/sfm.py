@@ -26,7 +26,7 @@ from aatrack_core.fsutil import atomic_write_text, publish, remove
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info, progress
 
-CODE = ("aatrack_build.colmap",)
+CODE = ("aatrack_build.colmap", "aatrack_build.vehicle_mask")
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,13 @@ class Config:
     """Retriangulate-and-adjust rounds of each global bundle adjustment (COLMAP default 5)."""
     ignore_redundant_points: bool = True
     """Leave redundant 3D points out of global bundle adjustment (much faster on long sequences)."""
+    mask_vehicles: bool = True
+    """Mask the detection boxes (dilated, see ``vehicle_mask.Margin``) out of feature extraction: vehicles, moving
+    or parked, give no features, matches or points."""
+    mask_margin_frac: float = 0.1
+    """Dilation of each box by this fraction of its size (see ``vehicle_mask.Margin``) ..."""
+    mask_margin_px: float = 4.0
+    """... plus this many pixels."""
     seed: int = 0
     min_registered_fraction: float = 0.9
     """Fail the stage when fewer frames than this fraction are registered."""
@@ -102,7 +109,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         raise StageError(f"{layout.frames}: {len(names)} frame(s) is too short to reconstruct (need at least 3)")
 
     work = layout.work("sfm")
-    key = json.dumps({"cfg": asdict(cfg), "names": names, "frames_sha": _sha(layout.frames)}, sort_keys=True)
+    key = json.dumps({"cfg": asdict(cfg), "names": names, "frames_sha": _sha(layout.frames),
+                      "detections_sha": _sha(layout.detections) if cfg.mask_vehicles else None}, sort_keys=True)
     if work.exists() and (work / "key.json").exists() and (work / "key.json").read_text() != key:
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -117,11 +125,20 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             remove(db)
             t0 = time.time()
             params = camera_params(cfg, W, H)
+            masks = None
+            if cfg.mask_vehicles:
+                from . import vehicle_mask
+
+                masks = work / "masks"
+                remove(masks)
+                boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names),
+                                                    vehicle_mask.Margin(cfg.mask_margin_frac, cfg.mask_margin_px), W, H)
+                phases["masked_fraction"] = vehicle_mask.write_masks(masks, names, boxes, W, H)
             colmap.import_images(db, image_dir, names, cfg.camera_model, params)
             chunk = 25
             for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
                 colmap.extract(db, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features, cfg.threads,
-                               cfg.first_octave)
+                               cfg.first_octave, mask_dir=masks)
             got = colmap.image_names_in_db(db)
             if got != names:
                 raise StageError(f"{db}: images were imported out of frame order; sequential matching needs frame order")
@@ -165,6 +182,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "camera": {"model": next(iter(rec.cameras.values())).model.name,
                    "params": list(map(float, next(iter(rec.cameras.values())).params))},
         "focal_prior_px": camera_params(cfg, W, H)[0],
+        "masked_pixel_fraction": phases.get("masked_fraction"),
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
     timing_report = {"timing_s": {k: round(v, 2) for k, v in timing.items()},
