@@ -28,7 +28,7 @@ from aatrack_core.geometry import intrinsics_matrix, rotmat_to_qvec
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info, progress
 
-CODE = ("aatrack_build.synth.scene", "aatrack_build.synth.traffic", "aatrack_build.synth.camera",
+CODE = ("aatrack_build.synth.scene", "aatrack_build.synth.families", "aatrack_build.synth.traffic", "aatrack_build.synth.camera",
         "aatrack_build.synth.render", "aatrack_build.synth.pictures", "aatrack_core.geometry")
 
 from aatrack_core.vehicles import CATEGORIES
@@ -38,6 +38,37 @@ from aatrack_core.vehicles import CATEGORIES
 class Config:
     seed: int = 0
     """Everything random derives from this seed: same manifest, same bytes."""
+    variant: str = "fixed"
+    """'fixed': the scene, flight and camera as the fields below say; 'random': ``draw(seed)`` picks the scene
+    family, the flight, altitude, pitch, field of view and its error, densities and traffic (those fields of
+    the manifest are then ignored; frames, size and the rest are kept)."""
+    scene: str = "roundabout"
+    """Scene family: roundabout, crossroads, t_junction, straight (a road with tree rows and verges) or parking
+    (a lot beside a road)."""
+    flight: str = "orbit"
+    """orbit (round the scene's centre, looking at it), forward (a straight pass), hover (with drift) or
+    lawnmower (a survey)."""
+    pitch_deg: float = 60.0
+    """Camera pitch below the horizon for forward, hover and lawnmower flights (90: straight down)."""
+    speed_mps: float = 3.0
+    """Ground speed of forward and lawnmower flights."""
+    heading_deg: float = 0.0
+    """Heading of forward and lawnmower flights and the first heading of a hover, from east towards north ..."""
+    follow_road: bool = False
+    """... or, when true, from the direction of the scene's first road (a pass along the road)."""
+    offset_m: float = 0.0
+    """Forward: the pass's distance to one side of the scene's centre; hover: how far from it the view may
+    centre."""
+    spacing_m: float = 25.0
+    """Lawnmower: distance between the legs."""
+    focal_error: float = 0.0
+    """The rendered camera's focal length differs from the nominal one (``hfov_deg``) by this fraction: the
+    builder knows only the nominal field of view, as a user knows the lens's specification."""
+    tree_density: float = 1.0
+    """Trees per metre of verge and per field area, relative to the default (a roundabout can only be thinned)."""
+    building_density: float = 1.0
+    stop_go_fraction: float = 0.15
+    """Fraction of moving vehicles that stop once along the way (traffic, a crossing) besides the yield line."""
     frames: int = 120
     """Number of frames (5 fps)."""
     fps: float = 5.0
@@ -46,7 +77,8 @@ class Config:
     height: int = 540
     """Rendered height in pixels (AU-AIR: 1080)."""
     hfov_deg: float = 79.6
-    """Horizontal field of view (Bebop 2 video, about 80 degrees: f = 1150 px at 1920 wide)."""
+    """Nominal horizontal field of view (Bebop 2 video, about 80 degrees: f = 1150 px at 1920 wide); the
+    rendered one is off by ``focal_error``."""
     traffic_rate_per_s: float = 0.4
     """Moving vehicles entering the scene per second (Poisson)."""
     stop_fraction: float = 0.35
@@ -93,7 +125,48 @@ class Config:
 
     @property
     def focal(self) -> float:
-        return (self.width / 2) / np.tan(np.deg2rad(self.hfov_deg) / 2)
+        """The rendered camera's focal length in pixels."""
+        return (self.width / 2) / np.tan(np.deg2rad(self.hfov_deg) / 2) * (1.0 + self.focal_error)
+
+
+def draw(seed: int) -> dict:
+    """The scene, flight and camera of a random variant, drawn from its seed (the ranges of the field)."""
+    from .camera import FLIGHTS
+    from .families import FAMILIES
+
+    rng = np.random.default_rng([seed, 99])
+    scene = FAMILIES[int(rng.integers(len(FAMILIES)))]
+    flight = FLIGHTS[int(rng.integers(len(FLIGHTS)))]
+    lo = float(rng.uniform(15, 55))
+    hi = float(min(lo + rng.uniform(0, 8), 60))
+    pitch = float(rng.uniform(40, 90))
+    out = {
+        "scene": scene, "flight": flight, "altitude_min_m": lo, "altitude_max_m": hi, "pitch_deg": pitch,
+        "hfov_deg": float(rng.uniform(60, 95)), "focal_error": float(rng.uniform(-0.03, 0.03)),
+        "tree_density": float(rng.uniform(0.5, 1.5)), "building_density": float(rng.uniform(0.3, 1.5)),
+        "traffic_rate_per_s": float(rng.uniform(0.15, 0.5)), "stop_fraction": float(rng.uniform(0.2, 0.6)),
+        "stop_go_fraction": float(rng.uniform(0.05, 0.4)), "parked": int(rng.integers(4, 25)),
+        "speed_mps": float(rng.uniform(2, 6)), "heading_deg": float(rng.uniform(-30, 30) + 180 * rng.integers(2)),
+        "follow_road": True,
+        "offset_m": float(rng.uniform(0, 12)), "spacing_m": float(rng.uniform(15, 30)),
+        "drift_m": float(rng.uniform(1, 8)), "wander_m": float(rng.uniform(1, 4)),
+        "orbit_start_deg": float(rng.uniform(0, 360)), "orbit_arc_deg": float(rng.choice([-1, 1]) * rng.uniform(40, 120)),
+        "scene_extent_m": 150.0, "texture_res_m": 0.06,
+    }
+    # an orbit looks at the centre: its radius gives the pitch (kept off nadir, where looking at a point degenerates)
+    out["orbit_radius_m"] = float(max(0.5 * (lo + hi) / np.tan(np.deg2rad(min(pitch, 80.0))), 5.0))
+    return out
+
+
+def effective(cfg: Config) -> Config:
+    """The config a variant renders with: a random one's draws filled in."""
+    if cfg.variant == "fixed":
+        return cfg
+    if cfg.variant != "random":
+        raise ValueError(f"[synth] variant must be 'fixed' or 'random', not {cfg.variant!r}")
+    from dataclasses import replace
+
+    return replace(cfg, **draw(cfg.seed))
 
 
 def outputs(layout: Layout) -> list[Path]:
@@ -113,17 +186,31 @@ class World:
         self.cfg = cfg
         rng = np.random.default_rng(cfg.seed)
         E = cfg.scene_extent_m
-        self.lay = scene.make_layout(rng, E)
+        self.lay = scene.make_layout(rng, E, cfg.scene, cfg.tree_density, cfg.building_density)
         self.trees = scene.tree_mesh(self.lay, rng)
         self.buildings = scene.building_mesh(self.lay, rng)
         self.detail = scene._noise(rng, (512, 512), ((16, 1.0), (64, 0.7), (256, 0.5)))
         self.times = np.arange(cfg.frames) / cfg.fps
         T = self.times[-1] if cfg.frames > 1 else 1.0
         self.vehicles = traffic.make_traffic(self.lay, rng, -45.0, T, cfg.traffic_rate_per_s, cfg.stop_fraction,
-                                             cfg.parked, E - 5)
-        self.states = traffic.simulate(self.vehicles, self.times)
-        self.flight = camera.fly(cfg.frames, rng, cfg.orbit_radius_m, cfg.orbit_start_deg, cfg.orbit_arc_deg,
-                                 (cfg.altitude_min_m, cfg.altitude_max_m), cfg.drift_m, cfg.wander_m)
+                                             cfg.parked, E - 5, cfg.stop_go_fraction)
+        self.states = traffic.simulate(self.vehicles, self.times, junction=self.lay.junction)
+        alt = (cfg.altitude_min_m, cfg.altitude_max_m)
+        pitch, heading, dt = np.deg2rad(cfg.pitch_deg), np.deg2rad(cfg.heading_deg), 1.0 / cfg.fps
+        if cfg.follow_road:
+            heading += float(self.lay.arm_angles[0]) if not self.lay.roads else float(np.arctan2(
+                *(self.lay.roads[0][0][-1] - self.lay.roads[0][0][0])[::-1]))
+        if cfg.flight == "orbit":
+            self.flight = camera.fly(cfg.frames, rng, cfg.orbit_radius_m, cfg.orbit_start_deg, cfg.orbit_arc_deg,
+                                     alt, cfg.drift_m, cfg.wander_m)
+        elif cfg.flight == "forward":
+            self.flight = camera.forward(cfg.frames, rng, dt, cfg.speed_mps, heading, pitch, alt, cfg.offset_m)
+        elif cfg.flight == "hover":
+            self.flight = camera.hover(cfg.frames, rng, heading, pitch, alt, cfg.drift_m, cfg.offset_m)
+        elif cfg.flight == "lawnmower":
+            self.flight = camera.lawnmower(cfg.frames, rng, dt, cfg.speed_mps, heading, pitch, alt, cfg.spacing_m)
+        else:
+            raise ValueError(f"[synth] flight {cfg.flight!r} unknown (choose from {', '.join(camera.FLIGHTS)})")
         self.log = camera.flight_log(self.flight, 1.0 / cfg.fps, rng, cfg.latitude0, cfg.longitude0)
         f = cfg.focal
         self.K = intrinsics_matrix(f, f, cfg.width / 2, cfg.height / 2)
@@ -254,6 +341,7 @@ def run(cfg: Config, layout: Layout, manifest) -> Path:
     from . import pictures
     from .scene import scene_trimesh
 
+    cfg = effective(cfg)
     work = layout.work("synth")
     key = _cfg_key(cfg)
     keyfile = work / "config_key"
@@ -321,7 +409,9 @@ def run(cfg: Config, layout: Layout, manifest) -> Path:
     _write_truth(world, rows_all, truth_tmp)
     scene_trimesh(world.lay, world.trees, world.buildings, cfg.scene_extent_m).export(truth_tmp / "scene.ply")
     pictures.preview(world, rows_all, src_tmp / "images", truth_tmp / "preview.jpg")
-    pictures.topview(world, rows_all, truth_tmp / "topview.png")
+    big = cfg.scene_extent_m > 110  # the default scene keeps its picture's framing
+    pictures.topview(world, rows_all, truth_tmp / "topview.png", half=cfg.scene_extent_m if big else 70.0,
+                     px_per_m=4.0 if big else 8.0)
     publish(src_tmp, layout.source)
     publish(truth_tmp, layout.truth)
     shutil.rmtree(work, ignore_errors=True)

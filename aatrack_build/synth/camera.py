@@ -1,5 +1,5 @@
-"""The drone's flight: a Parrot Bebop 2 circling and drifting over the roundabout, and its flight log."""
-
+"""The drone's flight and its flight log: an orbit round the scene's centre, a forward pass, a hover with drift,
+or a lawnmower survey; the camera's pitch below the horizon is fixed by the flight (orbits look at the centre)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,6 +8,7 @@ import numpy as np
 
 from aatrack_core.geometry import look_at
 
+FLIGHTS = ("orbit", "forward", "hover", "lawnmower")
 EARTH_R = 6378137.0
 G = 9.81
 
@@ -43,6 +44,96 @@ def fly(n: int, rng: np.random.Generator, orbit_radius: float, orbit_start_deg: 
     R = np.stack([look_at(centres[i], targets[i], roll[i]) for i in range(n)])
     t = -np.einsum("nij,nj->ni", R, centres)
     return Flight(centres, R, t, targets)
+
+
+def rotation(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
+    """World->camera rotation (COLMAP axes) of a camera heading ``yaw`` (rad, from +x towards +y) and looking
+    ``pitch`` below the horizon (pi/2: straight down); image right is the heading's right, also at nadir."""
+    f = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
+    x = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    R = np.stack([x, np.cross(f, x), f])
+    if roll:
+        c, s = np.cos(roll), np.sin(roll)
+        R = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]]) @ R
+    return R
+
+
+def _posed(rng: np.random.Generator, centres: np.ndarray, yaw: np.ndarray, pitch: np.ndarray) -> Flight:
+    """Flight from camera centres and headings: gimbal noise on yaw, pitch and roll; look-at = optical axis on z=0."""
+    n = len(centres)
+    yaw = yaw + _smooth_noise(rng, n, np.deg2rad(1.5), 15)
+    pitch = np.clip(pitch + _smooth_noise(rng, n, np.deg2rad(0.8), 15), np.deg2rad(20), np.deg2rad(90))
+    roll = _smooth_noise(rng, n, np.deg2rad(0.6), 10)
+    R = np.stack([rotation(yaw[i], pitch[i], roll[i]) for i in range(n)])
+    t = -np.einsum("nij,nj->ni", R, centres)
+    f = R[:, 2]
+    targets = centres + f * (centres[:, 2] / np.maximum(-f[:, 2], 0.05))[:, None]
+    return Flight(centres, R, t, targets)
+
+
+def _altitude(rng: np.random.Generator, n: int, altitude: tuple[float, float]) -> np.ndarray:
+    u = np.linspace(0, 1, n)
+    return altitude[0] + (altitude[1] - altitude[0]) * (0.5 - 0.5 * np.cos(2 * np.pi * (0.6 * u + rng.uniform(0, 0.3))))
+
+
+def _back_off(h: np.ndarray, pitch: float) -> np.ndarray:
+    """Horizontal distance from the camera to where its optical axis meets the ground."""
+    return h / np.tan(pitch) if pitch < np.deg2rad(89.9) else np.zeros_like(h)
+
+
+def forward(n: int, rng: np.random.Generator, dt: float, speed: float, heading: float, pitch: float,
+            altitude: tuple[float, float], offset_m: float) -> Flight:
+    """A straight pass at ``speed`` m/s along ``heading``, the view's centre crossing the scene's centre,
+    ``offset_m`` to one side of it, with a few metres of lateral wander."""
+    d = np.array([np.cos(heading), np.sin(heading)])
+    side = np.array([d[1], -d[0]])
+    h = _altitude(rng, n, altitude)
+    s = (np.arange(n) - (n - 1) / 2) * dt * speed
+    look = s[:, None] * d + (offset_m + _smooth_noise(rng, n, 1.5, 40))[:, None] * side
+    xy = look - _back_off(h, pitch)[:, None] * d
+    return _posed(rng, np.column_stack([xy, h]), np.full(n, heading), np.full(n, pitch))
+
+
+def hover(n: int, rng: np.random.Generator, heading: float, pitch: float, altitude: tuple[float, float],
+          drift_m: float, offset_m: float) -> Flight:
+    """Holding station near the scene's centre: the position drifts by about ``drift_m``, the heading turns slowly."""
+    u = np.linspace(0, 1, n)
+    yaw = heading + np.deg2rad(rng.uniform(-40, 40)) * (u - 0.5)
+    h = _altitude(rng, n, (altitude[0], min(altitude[0] + 2.0, altitude[1])))
+    look = rng.uniform(-offset_m, offset_m, 2) + np.column_stack([_smooth_noise(rng, n, drift_m, 60),
+                                                                  _smooth_noise(rng, n, drift_m, 60)])
+    xy = look - _back_off(h, pitch)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
+    return _posed(rng, np.column_stack([xy, h]), yaw, np.full(n, pitch))
+
+
+def lawnmower(n: int, rng: np.random.Generator, dt: float, speed: float, heading: float, pitch: float,
+              altitude: tuple[float, float], spacing_m: float) -> Flight:
+    """A survey: parallel legs along ``heading`` ``spacing_m`` apart, turning at their ends, at ``speed`` m/s;
+    the camera looks along the direction of travel."""
+    from .traffic import _chaikin
+
+    total = speed * dt * (n - 1)
+    leg = float(np.clip(total / 3.2, 30.0, 90.0))
+    legs = int(np.ceil(total / (leg + spacing_m))) + 1
+    d = np.array([np.cos(heading), np.sin(heading)])
+    side = np.array([d[1], -d[0]])
+    pts = []
+    for k in range(legs):
+        a, b = (-leg / 2, leg / 2) if k % 2 == 0 else (leg / 2, -leg / 2)
+        off = (k - (legs - 1) / 2) * spacing_m
+        pts += [a * d + off * side, b * d + off * side]
+    path = _chaikin(np.array(pts), 3)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    arc = np.r_[0, np.cumsum(seg)]
+    s = np.linspace(0, min(total, arc[-1]), n) + max(0.0, (arc[-1] - total) / 2)
+    look = np.column_stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])])
+    tang = np.gradient(look, axis=0)
+    yaw = np.unwrap(np.arctan2(tang[:, 1], tang[:, 0]))
+    k = np.exp(-0.5 * (np.arange(-15, 16) / 5.0) ** 2)
+    yaw = np.convolve(np.pad(yaw, 15, mode="edge"), k / k.sum(), mode="valid")
+    h = _altitude(rng, n, altitude)
+    xy = look - _back_off(h, pitch)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
+    return _posed(rng, np.column_stack([xy, h]), yaw, np.full(n, pitch))
 
 
 def flight_log(f: Flight, dt: float, rng: np.random.Generator, lat0: float, lon0: float) -> dict[str, np.ndarray]:

@@ -56,10 +56,15 @@ def topview(world, rows: list[dict], out: Path, half: float = 70.0, px_per_m: fl
 
     img = np.full((S, S, 3), (70, 120, 70), np.uint8)
     c = tuple(P([0, 0])[0])
-    for a in world.lay.arm_angles:
-        u = unit(a)
-        cv2.line(img, tuple(P(RING_INNER * u)[0]), tuple(P(200 * u)[0]), (90, 90, 90), int(2 * ARM_HALF * px_per_m))
-    cv2.circle(img, c, int((RING_OUTER + RING_INNER) / 2 * px_per_m), (90, 90, 90), int((RING_OUTER - RING_INNER) * px_per_m))
+    if world.lay.family == "roundabout":
+        for a in world.lay.arm_angles:
+            u = unit(a)
+            cv2.line(img, tuple(P(RING_INNER * u)[0]), tuple(P(200 * u)[0]), (90, 90, 90), int(2 * ARM_HALF * px_per_m))
+        cv2.circle(img, c, int((RING_OUTER + RING_INNER) / 2 * px_per_m), (90, 90, 90), int((RING_OUTER - RING_INNER) * px_per_m))
+    for poly, hw in world.lay.roads:
+        cv2.polylines(img, [P(poly)], False, (90, 90, 90), max(1, int(2 * hw * px_per_m)))
+    for lot in world.lay.lots:
+        cv2.fillPoly(img, [P(lot)], (90, 90, 90))
     for x, y, sx, sy, yaw, h in world.lay.buildings:
         box = cv2.boxPoints(((float(P([x, y])[0][0]), float(P([x, y])[0][1])), (sx * px_per_m, sy * px_per_m), -np.rad2deg(yaw)))
         cv2.fillPoly(img, [box.astype(np.int32)], (150, 160, 175))

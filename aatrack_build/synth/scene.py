@@ -1,4 +1,7 @@
-"""The static scene of a generated sequence: a roundabout with roads, trees and buildings.
+"""The static scene of a generated sequence: roads, trees, buildings and parking bays.
+
+The roundabout family lives here; the other families (crossroads, T-junction, straight road with tree rows,
+parking lot beside a road) are in ``families``, which also draws their ground texture.
 
 World frame = ground frame: metres, x east, y north, z up, origin at the
 roundabout's centre on the ground (z = 0 is the ground plane).
@@ -28,6 +31,12 @@ class Layout2D:
     trees: list[tuple[float, float, float, float]] = field(default_factory=list)  # x, y, canopy radius, canopy centre z
     buildings: list[tuple[float, float, float, float, float, float]] = field(default_factory=list)  # x, y, sx, sy, yaw, h
     parking: list[tuple[float, float, float]] = field(default_factory=list)  # x, y, yaw of parking bays
+    family: str = "roundabout"
+    roads: list[tuple[np.ndarray, float]] = field(default_factory=list)  # centre polylines (K, 2) and half widths
+    routes: list[tuple[np.ndarray, float]] = field(default_factory=list)  # lane paths (0.25 m steps), yield arc length
+    junction: tuple[float, float, float] | None = (0.0, 0.0, RING_OUTER)  # where traffic slows and yields: x, y, r
+    lots: list[np.ndarray] = field(default_factory=list)  # asphalt polygons (parking lots)
+    crossings: list[tuple[float, float, float]] = field(default_factory=list)  # zebra crossings: x, y, road heading
 
 
 def unit(a):
@@ -39,7 +48,22 @@ def perp_right(d):
     return np.array([d[1], -d[0]])
 
 
-def make_layout(rng: np.random.Generator, extent: float) -> Layout2D:
+def make_layout(rng: np.random.Generator, extent: float, family: str = "roundabout", tree_density: float = 1.0,
+                building_density: float = 1.0) -> Layout2D:
+    """The ground layout of a scene family, drawn from rng."""
+    if family != "roundabout":
+        from . import families
+
+        return families.make(family, rng, extent, tree_density, building_density)
+    lay = _roundabout(rng, extent)
+    if tree_density < 1.0 or building_density < 1.0:  # thinned with an rng of its own: density 1 draws as before
+        thin = np.random.default_rng([int(rng.integers(2 ** 31)), 5])
+        lay.trees = [t for k, t in enumerate(lay.trees) if k == 0 or thin.random() < tree_density]
+        lay.buildings = [b for b in lay.buildings if thin.random() < building_density]
+    return lay
+
+
+def _roundabout(rng: np.random.Generator, extent: float) -> Layout2D:
     base = rng.uniform(0, np.pi / 2)
     arms = (base + np.arange(4) * np.pi / 2 + rng.uniform(-0.15, 0.15, 4)) % (2 * np.pi)
     lay = Layout2D(arm_angles=arms)
@@ -102,14 +126,14 @@ def _noise(rng, shape, octaves=((8, 1.0), (32, 0.6), (128, 0.4), (512, 0.3), (20
     return np.clip((acc - lo) / (hi - lo + 1e-6), 0, 1)
 
 
-def ground_texture(lay: Layout2D, rng: np.random.Generator, extent: float, res: float) -> np.ndarray:
-    """RGB uint8 texture of the ground over [-extent, extent]², res metres per pixel; row 0 is north."""
-    n = int(round(2 * extent / res))
+def texel_grid(n: int, extent: float, res: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ground x, y (metres) of every texel centre; row 0 is north."""
     xs = (np.arange(n, dtype=np.float32) + 0.5) * res - extent
-    X = np.broadcast_to(xs[None, :], (n, n))
-    Y = np.broadcast_to(-xs[:, None], (n, n))  # row 0 = +extent (north)
-    R = np.hypot(X, Y)
+    return np.broadcast_to(xs[None, :], (n, n)), np.broadcast_to(-xs[:, None], (n, n))
 
+
+def grass(rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
+    """Grass with dry patches (float32 RGB, n x n) and the three noise fields it was made of."""
     n1 = _noise(rng, (n, n))
     n2 = _noise(rng, (n, n))
     fine = _noise(rng, (n, n), ((256, 0.5), (1024, 0.7), (n // 2, 1.0)))
@@ -119,6 +143,19 @@ def ground_texture(lay: Layout2D, rng: np.random.Generator, extent: float, res: 
     img[..., 2] = 45 + 25 * n2 + 15 * fine
     m = n2 > 0.82  # dry patches
     img[m] = np.stack([120 + 30 * fine[m], 105 + 30 * fine[m], 80 + 20 * fine[m]], -1)
+    return img, n1, n2, fine
+
+
+def ground_texture(lay: Layout2D, rng: np.random.Generator, extent: float, res: float) -> np.ndarray:
+    """RGB uint8 texture of the ground over [-extent, extent]², res metres per pixel; row 0 is north."""
+    if lay.family != "roundabout":
+        from . import families
+
+        return families.texture(lay, rng, extent, res)
+    n = int(round(2 * extent / res))
+    X, Y = texel_grid(n, extent, res)
+    R = np.hypot(X, Y)
+    img, n1, n2, fine = grass(rng, n)
 
     road = (R >= RING_INNER) & (R <= RING_OUTER)
     walk = (R > RING_OUTER) & (R <= RING_OUTER + SIDEWALK)
@@ -149,8 +186,13 @@ def ground_texture(lay: Layout2D, rng: np.random.Generator, extent: float, res: 
     white |= ring & (np.abs(R - (RING_INNER + 0.4)) < lw)
     white |= ring & (np.abs(R - (RING_OUTER - 0.4)) < lw) & ~ring_gap
     white |= ring & (np.abs(R - 13.0) < lw / 1.5) & ((ang * 13.0 / 3.0) % 1.0 < 0.5)
-    # parking bays: asphalt and lines, computed in a window around each bay
-    for x, y, yaw in lay.parking:
+    paint_bays(img, white, lay.parking, X, Y, n2, fine, extent, res)
+    return finish(img, white, road, fine)
+
+
+def paint_bays(img, white, bays, X, Y, n2, fine, extent: float, res: float, lw: float = 0.15) -> None:
+    """Parking bays: asphalt and side lines, computed in a window around each bay (in place)."""
+    for x, y, yaw in bays:
         c = int((x + extent) / res)
         r0 = int((extent - y) / res)
         w = int(4 / res)
@@ -164,6 +206,10 @@ def ground_texture(lay: Layout2D, rng: np.random.Generator, extent: float, res: 
         v = 70 + 22 * n2[sl][bay] + 38 * fine[sl][bay]
         sub[bay] = np.stack([v, v, v + 4], -1)
         white[sl] |= (np.abs(np.abs(a2) - 1.4) < lw) & (np.abs(a1) < 2.6)
+
+
+def finish(img, white, road, fine) -> np.ndarray:
+    """Paint the markings, stain the asphalt, and return the texture as uint8."""
     paint = 205 + 30 * fine[white]
     img[white] = np.stack([paint, paint, paint - 5], -1)
     stains = (fine < 0.08) & road

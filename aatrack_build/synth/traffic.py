@@ -80,7 +80,10 @@ def route(lay: Layout2D, a_in: int, n_turn: int, length: float) -> tuple[np.ndar
 
 
 def make_traffic(lay: Layout2D, rng: np.random.Generator, t0: float, t1: float, rate_per_s: float,
-                 stop_fraction: float, n_parked: int, arm_length: float) -> list[Vehicle]:
+                 stop_fraction: float, n_parked: int, arm_length: float, stop_go_fraction: float = 0.15) -> list[Vehicle]:
+    """Moving vehicles (Poisson arrivals, a route each, stops at the yield line and along the way) and parked ones.
+
+    Roundabouts draw their routes here (entry arm, exits to turn); other families bring their lane routes."""
     vs: list[Vehicle] = []
     oid = 0
     names = list(TYPE_P)
@@ -92,12 +95,15 @@ def make_traffic(lay: Layout2D, rng: np.random.Generator, t0: float, t1: float, 
             break
         cls = names[rng.choice(len(names), p=p)]
         dims, _ = TYPES[cls]
-        a_in = int(rng.integers(4))
-        poly, s_yield = route(lay, a_in, int(rng.choice([1, 2, 3], p=[0.35, 0.4, 0.25])), arm_length)
+        if lay.routes:
+            poly, s_yield = lay.routes[int(rng.integers(len(lay.routes)))]
+        else:
+            a_in = int(rng.integers(4))
+            poly, s_yield = route(lay, a_in, int(rng.choice([1, 2, 3], p=[0.35, 0.4, 0.25])), arm_length)
         stops = []
-        if rng.random() < stop_fraction:
+        if s_yield > 0 and rng.random() < stop_fraction:
             stops.append((s_yield - dims[0] / 2 - 0.5, float(rng.uniform(1.5, 6.0))))
-        if rng.random() < 0.15:  # a stop somewhere along the way (pedestrian crossing, traffic)
+        if rng.random() < stop_go_fraction:  # a stop somewhere along the way (pedestrian crossing, traffic)
             stops.append((float(rng.uniform(15, len(poly) * 0.25 - 15)), float(rng.uniform(1.0, 4.0))))
         cruise = float(rng.uniform(6.5, 10.0) * (0.8 if cls in ("Truck", "Bus") else 1.0))
         col = COLOURS[rng.integers(len(COLOURS))] * rng.uniform(0.9, 1.05)
@@ -116,8 +122,12 @@ def make_traffic(lay: Layout2D, rng: np.random.Generator, t0: float, t1: float, 
     return vs
 
 
-def simulate(vs: list[Vehicle], times: np.ndarray, dt: float = 0.1) -> dict[int, np.ndarray]:
-    """Positions per moving vehicle: {oid: (len(times), 4) [x, y, yaw, speed]} (NaN when not on the road)."""
+def simulate(vs: list[Vehicle], times: np.ndarray, dt: float = 0.1,
+             junction: tuple[float, float, float] | None = (0.0, 0.0, RING_OUTER)) -> dict[int, np.ndarray]:
+    """Positions per moving vehicle: {oid: (len(times), 4) [x, y, yaw, speed]} (NaN when not on the road).
+
+    Near the junction (x, y, radius; a roundabout's ring) vehicles slow down, and at the yield line they wait
+    while the junction near their entry is occupied; without a junction only stops and car following apply."""
     mv = [v for v in vs if v.moving]
     n = len(mv)
     s = np.zeros(n)
@@ -130,6 +140,7 @@ def simulate(vs: list[Vehicle], times: np.ndarray, dt: float = 0.1) -> dict[int,
     lens = np.array([x.dims[0] for x in mv])
     out = {x.oid: np.full((len(times), 4), np.nan) for x in mv}
     acc, dec = 2.0, 3.0
+    jc, jr = (np.array(junction[:2]), junction[2]) if junction is not None else (None, 0.0)
     t = times[0] - 0.0
     steps_per_frame = max(1, int(round((times[1] - times[0]) / dt))) if len(times) > 1 else 1
     sim_t = min(x.spawn_t for x in mv) if mv else t
@@ -163,7 +174,7 @@ def simulate(vs: list[Vehicle], times: np.ndarray, dt: float = 0.1) -> dict[int,
             x = mv[i]
             # slower on the ring
             ahead_p, _ = xy_at(i, s[i] + 6)
-            if np.linalg.norm(ahead_p) < RING_OUTER + 1:
+            if junction is not None and np.linalg.norm(ahead_p - jc) < jr + 1:
                 target[i] = min(target[i], 5.5)
             if next_stop[i] < len(x.stops):
                 ss, dur = x.stops[next_stop[i]]
@@ -179,14 +190,14 @@ def simulate(vs: list[Vehicle], times: np.ndarray, dt: float = 0.1) -> dict[int,
                 else:
                     target[i] = min(target[i], np.sqrt(2 * dec * 0.8 * max(gap - 0.3, 0)))
         # yield: wait before the yield line while the ring near the entry is occupied
-        for i in idx:
+        for i in idx if junction is not None else ():
             x = mv[i]
             gap = x.s_yield - lens[i] / 2 - s[i]
             if -0.5 < gap < 12:
                 entry, _ = xy_at(i, x.s_yield + 3.0)
                 others = np.delete(np.arange(n), i)
                 near = np.linalg.norm(pos[others] - entry, axis=1) < 9.0 + lens[others] / 2
-                if near.any() and np.min(np.linalg.norm(pos[others][near], axis=1)) < RING_OUTER + 0.5:
+                if near.any() and np.min(np.linalg.norm(pos[others][near] - jc, axis=1)) < jr + 0.5:
                     target[i] = min(target[i], np.sqrt(2 * dec * 0.8 * max(gap - 0.3, 0)) if gap > 0.3 else 0.0)
         # car following: keep a gap to anything ahead in a narrow cone
         if len(idx) > 1:
