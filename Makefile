@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv dataset test bench clean
+.PHONY: venv dataset test bench sweep clean
 
 venv: $(STAMP)
 
@@ -20,6 +20,11 @@ $(STAMP): requirements.txt pyproject.toml
 dataset: venv
 	$(VENV)/bin/aatrack build seq0 seq1 --until tracks --jobs 2
 	$(VENV)/bin/aatrack check seq0 seq1 || echo "make dataset: some quality checks failed, see build/seq0/quality.txt and build/seq1/quality.txt"
+
+## Eight randomized generated variants (scene family, flight, camera), each built and checked against its truth:
+## build/sweep/report.{md,json,png}. A failing variant does not stop the others.
+sweep: venv
+	$(VENV)/bin/aatrack sweep 8
 
 ## The test suite (what CI runs).
 test: venv

@@ -54,29 +54,38 @@ def build(
 ):
     """Run every stage that is missing or stale (skips fresh ones)."""
     ms = _manifests(seqs)
-    if jobs > 1 and len(ms) > 1:
-        _build_parallel(ms, until, force, jobs, root)
-        return
+    failed = build_many(ms, until, force, jobs, root, keep_going=len(ms) > 1)
+    if failed:
+        raise StageError(f"build failed for {', '.join(failed)}; its error is printed above")
+
+
+def build_many(ms: list[mf.Manifest], until, force, jobs: int, root, keep_going: bool = True,
+               log_dir: Optional[Path] = None) -> list[str]:
+    """Build every sequence (``jobs`` at a time, each in its own process when more than one); returns the ones
+    that failed. ``log_dir``: each sequence's log goes to ``log_dir/<name>.log`` instead of the terminal."""
+    if jobs > 1 and len(ms) > 1 or log_dir is not None:
+        return _build_parallel(ms, until, force, jobs, root, log_dir)
     failed = []
     for m in ms:  # every sequence is built; the failures are listed at the end (as with --jobs)
         try:
             _pipeline(m, root).run(until=until, force=force)
         except AatrackError as e:
-            if len(ms) == 1:
+            if not keep_going:
                 raise
             console.print(f"[red]Error:[/] {e}", soft_wrap=True)
             failed.append(m.name)
-    if failed:
-        raise StageError(f"build failed for {', '.join(failed)}; its error is printed above")
+    return failed
 
 
-def _build_parallel(ms: list[mf.Manifest], until, force, jobs: int, root) -> None:
+def _build_parallel(ms: list[mf.Manifest], until, force, jobs: int, root, log_dir: Optional[Path] = None) -> list[str]:
     """One `aatrack build` process per sequence, at most ``jobs`` at a time; progress bars off, log lines kept."""
     import subprocess
     import time
 
     env = {**os.environ, "AATRACK_NO_PROGRESS": "1"}
-    todo, running, failed = list(ms), {}, []
+    todo, running, failed, logs = list(ms), {}, [], []
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
     while todo or running:
         while todo and len(running) < jobs:
             m = todo.pop(0)
@@ -84,15 +93,43 @@ def _build_parallel(ms: list[mf.Manifest], until, force, jobs: int, root) -> Non
             for opt, val in (("--until", until), ("--force", force), ("--root", _root(root))):
                 if val is not None:
                     cmd += [opt, str(val)]
-            running[m.name] = subprocess.Popen(cmd, env=env)
+            log = open(log_dir / f"{m.name}.log", "w") if log_dir is not None else None
+            logs.append(log)
+            running[m.name] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT if log else None)
         for name, proc in list(running.items()):
             if proc.poll() is not None:
                 del running[name]
                 if proc.returncode != 0:
-                    failed.append(f"{name} (exit {proc.returncode})")
+                    failed.append(name)
+                    console.print(f"[red]✗[/] {name} failed (exit {proc.returncode})")
+                elif log_dir is not None:
+                    console.print(f"[green]✓[/] {name} built")
         time.sleep(0.2)
-    if failed:
-        raise StageError(f"build failed for {', '.join(failed)}; its error is printed above")
+    for log in logs:
+        if log is not None:
+            log.close()
+    return failed
+
+
+@app.command(epilog="Example: aatrack sweep 8   |   aatrack sweep 2 --frames 150 --first-seed 5010")
+def sweep(
+    n: Annotated[int, typer.Argument(help="Number of random variants.")] = 8,
+    first_seed: Annotated[int, typer.Option(help="Seed of the first variant (seq0/seq1/tiny's seeds are skipped).")] = 5000,
+    frames: Annotated[int, typer.Option(help="Frames per variant (5 fps).")] = 200,
+    width: Annotated[int, typer.Option(help="Frame width in pixels.")] = 640,
+    height: Annotated[int, typer.Option(help="Frame height in pixels.")] = 360,
+    jobs: Annotated[int, typer.Option(help="Variants built at once, each in its own process.")] = 2,
+    root: RootOpt = None,
+):
+    """Build N randomized generated variants (scene family, flight, altitude, pitch, field of view, densities),
+    check each against its truth and write sweep/report.{md,json,png} with every figure, the median and the worst.
+    A failing variant does not stop the others."""
+    from . import sweep as sw
+    from .pipeline import DEFAULT_BUILD_ROOT
+
+    r = _root(root) or DEFAULT_BUILD_ROOT
+    for p in sw.run(n, first_seed, frames, width, height, jobs, r):
+        out.print(f"wrote {p}")
 
 
 @app.command("build-depth", epilog="Example: aatrack build-depth seq1")

@@ -35,8 +35,12 @@ class Config:
     """Horizontal field of view of the camera; gives the focal-length prior (Bebop 2 video: about 80 degrees)."""
     camera_model: str = "SIMPLE_PINHOLE"
     """COLMAP camera model shared by all frames."""
-    refine_focal: bool = False
-    """Let bundle adjustment move the focal length (weakly constrained on flat, oblique scenes)."""
+    refine_focal: bool = True
+    """Let bundle adjustment refine the focal length from the field-of-view prior: a lens's nominal field of view
+    is off by a few percent (the generator's variants by up to 3 %), and a focal length fixed at the wrong value
+    bends the metric frame (3.5 % camera error of the altitude on a forward flight with a 3.2 % error). It is
+    weakly constrained on flat ground seen from straight above; ``sfm/report.json`` gives the prior and the
+    estimate."""
     max_features: int = 1600
     """SIFT features per image."""
     first_octave: int = 0
@@ -182,6 +186,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "camera": {"model": next(iter(rec.cameras.values())).model.name,
                    "params": list(map(float, next(iter(rec.cameras.values())).params))},
         "focal_prior_px": camera_params(cfg, W, H)[0],
+        "focal_change_pct": 100 * (float(next(iter(rec.cameras.values())).params[0]) / camera_params(cfg, W, H)[0] - 1),
         "masked_pixel_fraction": phases.get("masked_fraction"),
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes

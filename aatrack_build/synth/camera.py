@@ -108,8 +108,8 @@ def hover(n: int, rng: np.random.Generator, heading: float, pitch: float, altitu
 
 def lawnmower(n: int, rng: np.random.Generator, dt: float, speed: float, heading: float, pitch: float,
               altitude: tuple[float, float], spacing_m: float) -> Flight:
-    """A survey: parallel legs along ``heading`` ``spacing_m`` apart, turning at their ends, at ``speed`` m/s;
-    the camera looks along the direction of travel."""
+    """A survey: the drone flies parallel legs along ``heading`` ``spacing_m`` apart, turning at their ends, at
+    ``speed`` m/s; the camera looks along the direction of travel."""
     from .traffic import _chaikin
 
     total = speed * dt * (n - 1)
@@ -126,13 +126,12 @@ def lawnmower(n: int, rng: np.random.Generator, dt: float, speed: float, heading
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     arc = np.r_[0, np.cumsum(seg)]
     s = np.linspace(0, min(total, arc[-1]), n) + max(0.0, (arc[-1] - total) / 2)
-    look = np.column_stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])])
-    tang = np.gradient(look, axis=0)
+    xy = np.column_stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])])
+    tang = np.gradient(xy, axis=0)
     yaw = np.unwrap(np.arctan2(tang[:, 1], tang[:, 0]))
     k = np.exp(-0.5 * (np.arange(-15, 16) / 5.0) ** 2)
     yaw = np.convolve(np.pad(yaw, 15, mode="edge"), k / k.sum(), mode="valid")
-    h = _altitude(rng, n, altitude)
-    xy = look - _back_off(h, pitch)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
+    h = _altitude(rng, n, altitude)  # the drone flies the pattern; its camera looks ahead along the leg
     return _posed(rng, np.column_stack([xy, h]), yaw, np.full(n, pitch))
 
 

@@ -132,9 +132,13 @@ def _parking(rng: np.random.Generator, length: float) -> Layout2D:
         if np.dot(d, u) < 0:
             t0, t1 = -t1, -t0
         mid = (gap + depth / 2) * n
-        pts = [-length * d + lane, (t0 - 8) * d + lane, (t0 + 2) * d + (gap - 0.5) * n, (t0 + 4) * d + mid,
-               (t1 - 4) * d + mid, (t1 - 2) * d + (gap - 0.5) * n, (t1 + 8) * d + lane, length * d + lane]
+        edge = (ARM_HALF - 0.5) * n
+        pts = [-length * d + lane, (t0 - 8) * d + lane, (t0 + 1) * d + edge, (t0 + 2) * d + (gap - 0.5) * n,
+               (t0 + 4) * d + mid, (t1 - 4) * d + mid, (t1 - 2) * d + (gap - 0.5) * n, (t1 - 1) * d + edge,
+               (t1 + 8) * d + lane, length * d + lane]
         lay.routes.append((_path(pts), -1.0))
+        for t in (t0 + 2, t1 - 2):  # driveways from the road's edge into the lot
+            lay.roads.append((np.array([t * d + ARM_HALF * n, t * d + (gap + 1.5) * n]), 4.5))  # flared
     return lay
 
 
