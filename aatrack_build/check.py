@@ -29,7 +29,10 @@ class Config:
     min_registered_fraction: float = 0.98
     max_reproj_error_px: float = 1.5
     min_plane_inlier_ratio: float = 0.1
-    max_plane_rms_m: float = 0.3
+    max_plane_rms_frac: float = 0.02
+    """The ground plane's inliers lie within this fraction of the median camera height of it (RMS): 0.5 m at
+    25 m. How well the ground is measured follows the triangulation geometry (a hover's short baselines give
+    noisier points than an orbit), so the bar is relative to the range, not a fixed distance."""
     min_depth_coverage: float = 0.95
     """Fraction of a depth map's cells that must be valid."""
     min_tracks: int = 1
@@ -47,6 +50,11 @@ class Config:
     min_occlusion_f1: float = 0.90
     enforce_truth: bool = True
     """Fail on truth thresholds too (set false for exploratory profiles such as tiny)."""
+
+
+FIGURES = {"registered fraction", "mean reprojection error px", "plane inlier ratio", "plane inlier rms m",
+           "depth coverage (worst frame)", "moving tracks"}
+"""Checks of a figure against a limit, not of an artifact's integrity."""
 
 
 def outputs(layout: Layout) -> list[Path]:
@@ -102,7 +110,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if plane is not None:
         c.add("plane inlier ratio", plane["inlier_ratio"] >= cfg.min_plane_inlier_ratio, plane["inlier_ratio"],
               cfg.min_plane_inlier_ratio)
-        c.add("plane inlier rms m", plane["inlier_rms_m"] <= cfg.max_plane_rms_m, plane["inlier_rms_m"], cfg.max_plane_rms_m)
+        h = float(np.nanmedian(np.array(po["centre"], float)[:, 2])) if po is not None else float("nan")
+        lim = cfg.max_plane_rms_frac * h
+        c.add("plane inlier rms m", plane["inlier_rms_m"] <= lim, plane["inlier_rms_m"], round(lim, 3),
+              f"{100 * cfg.max_plane_rms_frac:g} % of the median camera height {h:.1f} m")
     if di is not None and po is not None:
         c.add("depth for every registered frame", di["has_depth"] == po["registered"], int(sum(di["has_depth"])),
               int(sum(po["registered"])))
@@ -154,7 +165,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 bad.append(rel)
         c.add(f"stamp {st.stem} matches its files", not bad, len(bad), 0, ", ".join(bad))
     truth = {}
-    if layout.truth.exists() and not c.failed():
+    # the errors against truth are measured whenever the artifacts are whole: a figure beyond its limit (a noisy
+    # ground, a weak model) still leaves every artifact readable
+    whole = not [x for x in c.failed() if x["check"] not in FIGURES]
+    if layout.truth.exists() and whole:
         from . import quality
 
         e = quality.reconstruction(layout)

@@ -1,9 +1,11 @@
 """Stage ``cloud``: filter the SfM cloud, fit the ground plane, give the scene metric scale and a ground frame.
 
-Order (SPEC §3): drop points near any camera centre (threshold relative to
+Order (SPEC §3): drop points seen inside detection boxes in most of their
+observations (vehicles), points near any camera centre (threshold relative to
 the flight height), then statistical outliers (10 neighbours, keep mean
 neighbour distances inside d_avg ± σ_lim with σ_lim = k·std), fit the ground
-plane with RANSAC, drop points below it. Then scale from camera height above
+plane with RANSAC (the lowest plane with support, inlier distance from the
+points' triangulation noise), drop points below it. Then scale from camera height above
 the plane against AU-AIR's reported altitude, and heading/position from GPS.
 """
 
@@ -35,12 +37,21 @@ class Config:
     sigma_k: float = 2.5
     """Statistical filter: σ_lim = sigma_k · std of the mean neighbour distances."""
     ransac_threshold_frac: float = 0.006
-    """RANSAC inlier distance as a fraction of the median flight height (0.15 m at 25 m)."""
+    """RANSAC inlier distance as a fraction of the median flight height (0.15 m at 25 m) ..."""
+    ransac_noise_k: float = 2.5
+    """... or this many times the ground points' expected height noise, when that is larger: a point triangulated
+    from cameras a baseline B apart at range Z errs by about Z² σ / (f B) along the ray (σ its reprojection
+    error), so a hovering drone (B of a few metres at 55 m range) measures the ground to half a metre, an orbit
+    to centimetres. The noise is the median over the points that lie low in the first fit."""
     ransac_iterations: int = 2000
+    max_below_fraction: float = 0.05
+    """A plane with more of the points than this under it (by twice the inlier distance) is not the ground (see
+    ``lowest_plane``): below the ground there is only triangulation noise."""
     below_ground_frac: float = 0.01
     """Points further below the plane than this fraction of the flight height are dropped."""
-    min_inlier_ratio: float = 0.1
-    """Fail when fewer points than this fraction support the ground plane."""
+    min_inlier_ratio: float = 0.05
+    """Fail when fewer points than this fraction support the ground plane (trees and buildings give most of the
+    features of a built-up or wooded scene: 80-88 % of the points of two generated variants lay above 1 m)."""
     max_gps_residual_m: float = 15.0
     """Fail when camera centres and GPS disagree by more than this (RMS) after the fit."""
     vehicle_share: float = 0.5
@@ -72,6 +83,27 @@ def fit_plane(xyz: np.ndarray, threshold: float, iterations: int, seed: int) -> 
     return np.r_[n, -n @ c], mask
 
 
+def lowest_plane(xyz: np.ndarray, cams: np.ndarray, threshold: float, iterations: int, seed: int,
+                 max_below: float, rounds: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """The ground: the lowest plane with support. RANSAC finds the plane with the most inliers, which in a wooded
+    or built-up scene can be the canopies' or the roofs' layer (86 % of one variant's points lay above 1 m); a
+    candidate with more than ``max_below`` of the points under it by more than twice the inlier distance is the
+    top of something, and the search goes on among the points under it (on two generated variants the second or
+third candidate was the ground; the first lay 6-8 m up, in the canopies). Returns the plane (normal towards the
+    cameras) and the inlier mask over ``xyz``."""
+    cand = np.arange(len(xyz))
+    for _ in range(rounds):
+        plane, _ = fit_plane(xyz[cand], threshold, iterations, seed)
+        if np.median(cams @ plane[:3] + plane[3]) < 0:
+            plane = -plane
+        h = xyz @ plane[:3] + plane[3]
+        under = h < -2 * threshold
+        if under.mean() <= max_below or under.sum() < 50:
+            break
+        cand = np.flatnonzero(h < -threshold)  # what lies under this candidate, its own inliers left out
+    return plane, np.abs(h) <= threshold
+
+
 def statistical_mask(xyz: np.ndarray, k: int, sigma_k: float) -> np.ndarray:
     """True for points whose mean distance to their k neighbours lies in d_avg ± sigma_k·std."""
     tree = cKDTree(xyz)
@@ -101,7 +133,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
     # a first plane to know the flight height in model units
     scene_size = np.median(np.linalg.norm(xyz - np.median(xyz, 0), axis=1))
-    plane0, _ = fit_plane(xyz, 0.01 * scene_size, cfg.ransac_iterations, cfg.seed)
+    plane0, _ = lowest_plane(xyz, C, 0.01 * scene_size, cfg.ransac_iterations, cfg.seed, cfg.max_below_fraction)
     h0 = np.abs(C @ plane0[:3] + plane0[3])
     h_med = float(np.median(h0))
 
@@ -114,9 +146,15 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     idx = np.flatnonzero(live)
     status[idx[~st]] = "statistical"
     live = status == "kept"
-    plane, inl_live = fit_plane(xyz[live], cfg.ransac_threshold_frac * h_med, cfg.ransac_iterations, cfg.seed)
-    if np.median(C @ plane[:3] + plane[3]) < 0:
-        plane = -plane
+    noise = point_noise(rec, pts, poses, xyz)
+    low = np.isfinite(noise) & (np.abs(xyz @ plane0[:3] + plane0[3]) < 0.1 * h_med)
+    threshold = max(cfg.ransac_threshold_frac * h_med, cfg.ransac_noise_k * float(np.median(noise[low]))
+                    if low.sum() >= 10 else 0.0)
+    plane, inl_live = lowest_plane(xyz[live], C, threshold, cfg.ransac_iterations, cfg.seed, cfg.max_below_fraction)
+    use = inl_live & np.isfinite(noise[live])
+    if use.sum() >= 10:
+        p2 = refine_weighted(xyz[live][use], noise[live][use])
+        plane = p2 if p2[:3] @ plane[:3] > 0 else -p2
     inlier = np.zeros(len(xyz), bool)
     inlier[np.flatnonzero(live)[inl_live]] = True
     ratio = float(inl_live.mean())
@@ -190,7 +228,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     out.update(qvec=np.array(q), tvec=np.array(tv), centre=np.array(cen))
     schema.write_parquet(out, "poses", layout.poses)
     schema.write_json({
-        "plane_sfm": list(map(float, plane)), "inlier_ratio": ratio,
+        "plane_sfm": list(map(float, plane)), "inlier_ratio": ratio, "ransac_threshold_m": float(s * threshold),
         "inlier_rms_m": float(s * np.sqrt(np.mean(height_sfm[inlier] ** 2))),
         "scale": s, "scale_gps": scale_gps, "scale_source": "altitude", "R": R.tolist(), "t": t.tolist(),
         "sim3": sim3.tolist(), "geo_reference": {"latitude": lat0, "longitude": lon0},
@@ -200,6 +238,39 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
          f"statistical {counts['statistical']}, below ground {counts['below_ground']}; plane inliers {100 * ratio:.1f} %; scale {s:.4f} m/unit "
          f"(GPS {scale_gps:.4f}); GPS residual {gps_res:.2f} m")
     return layout.ground_plane
+
+
+def point_noise(rec, pts: dict, poses: dict, xyz: np.ndarray) -> np.ndarray:
+    """Expected error (model units) of every point along its rays: Z² σ / (f B), B the distance between the first
+    and the last camera that see it, Z its range from them, σ its reprojection error (at least 0.3 px)."""
+    from . import colmap
+
+    reg = np.array(poses["registered"])
+    C = np.array(poses["centre"])
+    f = float(np.nanmedian(np.array(poses["fx"], float)))
+    obs = colmap.observations(rec, pts["point_id"])
+    index = {n: i for i, n in enumerate(poses["image_name"])}
+    fr = np.array([index[n] for n in obs["image_name"]], int)
+    first = np.full(len(xyz), np.iinfo(np.int64).max)
+    last = np.full(len(xyz), -1)
+    np.minimum.at(first, obs["row"], fr)
+    np.maximum.at(last, obs["row"], fr)
+    ok = (last >= 0) & reg[np.clip(first, 0, len(reg) - 1)] & reg[np.clip(last, 0, len(reg) - 1)]
+    out = np.full(len(xyz), np.inf)
+    a, b = first[ok], last[ok]
+    B = np.linalg.norm(C[b] - C[a], axis=1)
+    Z = 0.5 * (np.linalg.norm(xyz[ok] - C[a], axis=1) + np.linalg.norm(xyz[ok] - C[b], axis=1))
+    out[ok] = Z ** 2 * np.maximum(pts["error"][ok], 0.3) / (f * np.maximum(B, 1e-9))
+    return out
+
+
+def refine_weighted(xyz: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """Least-squares plane through points weighted by 1 / noise² (a hover's well-triangulated points count most)."""
+    w = 1.0 / np.maximum(noise, 1e-9) ** 2
+    w = w / w.sum()
+    c = (w[:, None] * xyz).sum(0)
+    n = np.linalg.svd(np.sqrt(w)[:, None] * (xyz - c), full_matrices=False)[2][-1]
+    return np.r_[n, -n @ c]
 
 
 def _in_vehicle_boxes(rec, point_ids: np.ndarray, frames: dict, layout: Layout, cfg: Config) -> np.ndarray:

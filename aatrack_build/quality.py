@@ -37,8 +37,14 @@ def reconstruction(layout: Layout) -> dict:
     G = np.array(gnd["centre"])[reg]
     _, R2, t2 = align(G, T, False)
     e_rig = np.linalg.norm(G @ R2.T + t2 - T, axis=1)
-    n_est = R2 @ np.array([0.0, 0.0, 1.0])
-    normal_err = float(np.rad2deg(np.arccos(np.clip(n_est[2], -1, 1))))
+    # the ground's normal as each camera sees it, estimated against true: independent of the path's shape (a
+    # rigid fit of a nearly straight forward path leaves its roll about the path free)
+    from aatrack_core.geometry import qvec_to_rotmat
+
+    up_est = np.array([qvec_to_rotmat(q)[:, 2] for q in np.array(gnd["qvec"])[reg]])
+    up_true = np.array([qvec_to_rotmat(q)[:, 2] for q in np.array(truth["qvec"])[reg]])
+    per_frame = np.rad2deg(np.arccos(np.clip(np.einsum("ni,ni->n", up_est, up_true), -1, 1)))
+    normal_err = float(np.mean(per_frame))
     return {
         "registered_fraction": float(reg.mean()),
         "trajectory_length_m": path,
@@ -48,6 +54,7 @@ def reconstruction(layout: Layout) -> dict:
         "camera_error_metric_pct_of_altitude": float(100 * np.sqrt(np.mean(e_rig ** 2)) / alt),
         "scale_error_pct": float(100 * (plane["scale"] / s_true - 1)),
         "ground_normal_error_deg": normal_err,
+        "ground_normal_error_worst_deg": float(per_frame.max()),
     }
 
 

@@ -97,6 +97,8 @@ def collect(root: Path, seed_list: list[int]) -> dict:
             row["focal_est_error_pct"] = round(100 * (f_est / json.loads(cam.read_text())["fx"] - 1), 2)
         if qp.exists():
             q = json.loads(qp.read_text())
+            row["failed_checks"] = [f"{c['check']} = {_fmt(c['value'])} (limit {c['limit']})" for c in q["checks"]
+                                    if not c["ok"] and c["enforced"]]
             for check, short, _ in BARS:
                 v, lim, ok = _value(q, check)
                 row["figures"][short] = v
@@ -169,6 +171,9 @@ def write_report(rep: dict, out: Path) -> list[Path]:
                  "variants hold every bar." + (f" Failed to build: {', '.join(failed)}." if failed else ""))
     for name, m in missed:
         lines.append(f"- {name} misses: {', '.join(m)}")
+    for r in rep["variants"]:
+        if r.get("failed_checks"):
+            lines.append(f"- {r['name']} fails the build's own check(s): {'; '.join(r['failed_checks'])}")
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     _plot(rep, out / "report.png")
     return [out / "report.md", out / "report.json", out / "report.png"]

@@ -71,7 +71,15 @@ class Config:
     moving_min_extent_m: float = 3.0
     """Moving-object rule: a track is moving when its ground positions span at least this many metres ..."""
     moving_min_speed_ms: float = 1.0
-    """... and its median speed over moving stretches exceeds this (parked cars are distractors)."""
+    """... and in a quarter of its track it moves faster than this (parked cars are distractors). Both are
+    measured on the ground path smoothed over ``moving_smooth_s`` and speeds over ``moving_baseline_s`` ..."""
+    moving_smooth_s: float = 1.0
+    """... a running median over this long: a box's edges jitter by a few percent of its size, so a position
+    cast from one box errs by about a tenth of a metre at 15 px/m ..."""
+    moving_baseline_s: float = 1.0
+    """... and displacements over this long: frame-to-frame, that error alone reads as 1 m/s at 5 fps (parked cars
+    of a forward flight at 27 m over a parking lot passed as moving), over 2 s it is a few cm/s. Short tracks use
+    their whole length."""
     depth_margin_m: float = 1.0
     """Depth evidence: a pixel of the object is hidden when the depth map's structure is this much nearer."""
     depth_min_fraction: float = 0.1
@@ -397,9 +405,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             continue
         fr = np.array([det["frame"][i] for i in ids])
         P = xy[ids]
-        extent = float(np.max(np.linalg.norm(P[:, None] - P[None], axis=2)))
-        sp = np.linalg.norm(np.diff(P, axis=0), axis=1) / np.diff(fr) * m.sample_rate_hz
-        speed = float(np.median(sp)) if len(sp) else 0.0
+        extent, sp = ground_motion(fr, P, m.sample_rate_hz, cfg)
+        speed = float(np.median(sp))
         c = int(np.bincount(cls[ids]).argmax())
         if extent < cfg.moving_min_extent_m or np.percentile(sp, 75) < cfg.moving_min_speed_ms:
             stationary.append({"detections": len(ids), "extent_m": extent, "median_speed_ms": speed,
@@ -493,6 +500,23 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     info(f"  {kept} moving tracks ({occ_tracks} occluded at some point), {len(stationary)} stationary dropped; "
          f"{report['rows']} rows, {report['interpolated_rows']} interpolated, {report['occluded_rows']} occluded")
     return layout.tracks
+
+
+def ground_motion(fr: np.ndarray, P: np.ndarray, fps: float, cfg: Config) -> tuple[float, np.ndarray]:
+    """Extent (m) of a track's smoothed ground path and its speeds (m/s) over the moving-rule's baseline."""
+    half = max(int(round(cfg.moving_smooth_s * fps / 2)), 0)
+    S = np.column_stack([_moving_median(fr, P[:, k], half) for k in range(2)])
+    extent = float(np.max(np.linalg.norm(S[:, None] - S[None], axis=2)))
+    base = min(max(int(round(cfg.moving_baseline_s * fps)), 1), int(fr[-1] - fr[0]))
+    if base < 1:
+        return extent, np.zeros(1)
+    j = np.searchsorted(fr, fr + base)  # the first detection at least `base` frames later
+    ok = j < len(fr)
+    if not ok.any():
+        j, ok = np.full(len(fr), len(fr) - 1), np.arange(len(fr)) == 0
+    a, b = np.flatnonzero(ok), j[ok]
+    sp = np.linalg.norm(S[b] - S[a], axis=1) / (fr[b] - fr[a]) * fps
+    return extent, sp
 
 
 def _moving_median(t: np.ndarray, v: np.ndarray, half: int) -> np.ndarray:

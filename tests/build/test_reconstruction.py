@@ -53,7 +53,7 @@ def test_cloud_keeps_every_point_with_its_reason(tiny_build):
     pts = schema.read_parquet(lay.points, "points").to_pydict()
     assert len(pts["status"]) == rec.num_points3D()
     st = np.array(pts["status"])
-    assert {"kept", "near_camera", "statistical"} <= set(st)
+    assert {"kept", "statistical"} <= set(st) <= {"kept", "vehicle", "near_camera", "statistical", "below_ground"}
     plane = schema.read_json(lay.ground_plane, "ground_plane")
     xyz = np.array(pts["xyz"])
     kept = xyz[st == "kept"]
@@ -91,3 +91,31 @@ def test_too_few_registered_frames_is_explicit(tiny_copy):
         p.run(until="sfm")
     msg = str(e.value)
     assert "sfm registered 40/40 frames (100.0 % < 101 %)" in msg and "Try overlap" in msg and "COLMAP log" in msg
+
+
+def test_no_feature_is_extracted_inside_a_detection_box(tiny_build):
+    """The boxes mask SIFT: vehicles, moving or parked, give no keypoints, so no matches and no points."""
+    from aatrack_build import vehicle_mask
+
+    lay = tiny_build.layout
+    rec = colmap.read_model(lay.sfm / "model")
+    fr = schema.read_parquet(lay.frames, "frames").to_pydict()
+    boxes = vehicle_mask.boxes_by_frame(lay.detections, len(fr["frame"]), vehicle_mask.Margin(0.0, 0.0),
+                                        fr["width"][0], fr["height"][0])
+    index = {n: i for i, n in enumerate(fr["image_name"])}
+    frame, xy = [], []
+    for im in rec.images.values():
+        for p in im.points2D:
+            frame.append(index[im.name])
+            xy.append(p.xy)
+    assert sum(len(b) for b in boxes) > 50 and len(xy) > 10000
+    assert not vehicle_mask.inside(boxes, np.array(frame), np.array(xy)).any()
+
+
+def test_a_point_seen_in_boxes_in_most_of_its_observations_is_a_vehicle():
+    from aatrack_build import vehicle_mask
+
+    boxes = [np.array([[10.0, 10.0, 20.0, 20.0]]), np.zeros((0, 4)), np.array([[0.0, 0.0, 5.0, 5.0]])]
+    frame = np.array([0, 0, 1, 2, 2])
+    xy = np.array([[15.0, 15.0], [25.0, 15.0], [15.0, 15.0], [4.9, 4.9], [5.0, 1.0]])
+    assert vehicle_mask.inside(boxes, frame, xy).tolist() == [True, False, False, True, False]
