@@ -30,7 +30,7 @@ from aatrack_core.geometry import intrinsics_matrix, pixel_rays, qvec_to_rotmat
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info, progress
 
-CODE = ("aatrack_core.depth", "aatrack_core.o3d")
+CODE = ("aatrack_core.depth", "aatrack_core.o3d", "aatrack_build.stereo", "aatrack_build.vehicle_mask")
 
 
 @dataclass(frozen=True)
@@ -73,10 +73,46 @@ class Config:
     """A ray's first hit counts as structure when it is this far nearer than the ground."""
     max_ground_range_m: float = 400.0
     """Ground farther than this from the camera is marked invalid."""
+    stereo: bool = True
+    """Add the structure that two-view stereo with registered neighbours finds (``StereoStructure``,
+    ``stereo.StereoParams``) to the solid hulls of the sparse points; vehicles' boxes are left out of it."""
+    stereo_grid_width: int = 320
+    """Stereo depths are taken on a grid this many cells wide."""
+    stereo_max_frames: int = 200
+    """At most this many frames (evenly spread) are matched: a longer sequence sees the same structure again."""
+    stereo_voxel_m: float = 0.5
+    """Voxel size of the fused structure."""
+    stereo_min_frames: int = 3
+    """A voxel needs points from this many frames (each with its own partner)."""
+    stereo_erode_cells: int = 2
+    """Each frame's stereo structure is eroded by this many grid cells (2 px of the working image each at the
+    default grid): SGBM gives the background pixels next to a canopy's edge the canopy's disparity ..."""
+    stereo_through_share: float = 0.25
+    """... a voxel is carved when more than this share of the frames that see it see through it instead ..."""
+    stereo_cube_share: float = 0.7
+    """... and each voxel is ray-cast as a cube this fraction of its size (the surface runs through the voxels;
+    full cubes stood out of it by up to half a voxel all round). Chosen on the sweep's tune half (seeds 5000,
+    5002, 5004, 5006; structure marked % / ground marked structure %): erosion 0 -> 1 -> 2 cells on 5004
+    84.9 / 16.4 -> 83.9 / 5.6 -> 83.0 / 3.8 and on 5000 92.2 / 4.1 -> 91.5 / 1.8 -> 90.4 / 1.3; carving share
+    0.5 -> 0.25: 5004 81.2 / 3.1, 5000 89.4 / 1.0; cubes 0.7 -> 0.5 lost recall (5004 77.4, 5000 81.4). With
+    these: 5002 89.6 / 0.8, 5006 90.2 / 2.3."""
+    stereo_height_margin_m: float = 2.0
+    """Stereo structure is no higher than the sparse cloud's tallest (99.5th percentile) plus this: a false match
+    with a large disparity floats a voxel between the camera and the scene (on a generated hover at 40 m, voxels
+    at 21-33 m hid a third of the ground)."""
 
 
 def outputs(layout: Layout) -> list[Path]:
     return [layout.depth]
+
+
+def inputs(layout: Layout, m: mf.Manifest, cfg: Config) -> list[Path]:
+    """The frames themselves (stereo reads them) and the detections (their boxes are no structure)."""
+    if not cfg.stereo or not layout.frames.exists():
+        return []
+    names = schema.read_parquet(layout.frames, "frames", columns=["image_name"]).to_pydict()["image_name"]
+    images = mf.input_paths(m, layout)[1]
+    return [layout.detections, *(images / n for n in names)]
 
 
 def structure_mesh(xyz: np.ndarray, error: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, int]:
@@ -187,6 +223,129 @@ class Baker:
                 "valid": np.packbits(valid), "structure_fraction": float(struct.mean())}
 
 
+class StereoStructure:
+    """Structure seen by two-view stereo, fused over the sequence into voxels.
+
+    Each used frame is matched with a registered neighbour (``stereo.partner``); its pixels in front of the ground
+    by more than the pair's depth uncertainty and more than ``min_height_m`` above it (vehicles' boxes left out)
+    become world points. A voxel is structure when points of at least ``stereo_min_frames`` frames fall in it: a
+    false match repeats rarely across pairs of other geometry, a canopy does. Frames without a partner (a hover
+    that barely moves) still get the structure the others saw."""
+
+    def __init__(self, layout: Layout, m: mf.Manifest, frames: dict, poses: dict, K: np.ndarray, cfg: Config,
+                 max_height_m: float = np.inf):
+        from . import stereo, vehicle_mask
+
+        self.cfg = cfg
+        self.max_height_m = max_height_m
+        self.p = stereo.StereoParams()
+        self.K = K
+        self.names = frames["image_name"]
+        self.images = mf.input_paths(m, layout)[1]
+        self.reg = np.array(poses["registered"])
+        self.R = [qvec_to_rotmat(q) if r else None for q, r in zip(poses["qvec"], self.reg)]
+        self.t = [np.array(t, float) for t in poses["tvec"]]
+        self.C = np.array([-R.T @ t if R is not None else np.full(3, np.nan) for R, t in zip(self.R, self.t)])
+        self.axes = np.array([R[2] if R is not None else np.full(3, np.nan) for R in self.R])
+        W, H = frames["width"][0], frames["height"][0]
+        self.boxes = vehicle_mask.boxes_by_frame(layout.detections, len(self.names), vehicle_mask.Margin(), W, H)
+        step = max(1, int(np.ceil(W / cfg.stereo_grid_width)))
+        u, v = np.meshgrid(np.arange(0, W, step) + step / 2, np.arange(0, H, step) + step / 2)
+        self.grid = u.shape
+        self.uv = np.column_stack([u.ravel(), v.ravel()])
+        self.rays = np.column_stack([(self.uv[:, 0] - K[0, 2]) / K[0, 0], (self.uv[:, 1] - K[1, 2]) / K[1, 1],
+                                     np.ones(len(self.uv))])
+
+    def _image(self, i: int) -> np.ndarray:
+        import cv2
+
+        img = cv2.imread(str(self.images / self.names[i]))
+        if img is None:
+            from aatrack_core.errors import InputError
+
+            raise InputError(self.images / self.names[i], "cannot read the frame for stereo")
+        return img
+
+    def stereo(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frame i's stereo depth and uncertainty on the grid (NaN without a match or partner), and which cells
+        are structure: in front of the ground by more than the uncertainty, high enough, no vehicle's box."""
+        from . import stereo, vehicle_mask
+
+        nan = np.full(len(self.uv), np.nan)
+        zg = ground_depth(self.K, self.R[i], self.t[i], self.uv)
+        rng = float(np.nanmedian(np.where(zg > 0, zg, np.nan)))
+        j = stereo.partner(i, self.C, self.axes, self.reg, rng, self.p)
+        if j is None:
+            return nan, nan, np.zeros(len(self.uv), bool)
+        z, sig = stereo.depth_at(self._image(i), self._image(j), self.K, self.R[i], self.t[i], self.R[j], self.t[j],
+                                 self.uv, self.p)
+        X = (self.rays * z[:, None] - self.t[i]) @ self.R[i]
+        with np.errstate(invalid="ignore"):
+            keep = (z > 0) & (z < zg - self.p.sigma_k * sig) & (X[:, 2] > self.p.min_height_m) \
+                & (X[:, 2] < self.max_height_m)
+        keep &= ~vehicle_mask.inside(self.boxes, np.full(len(self.uv), i), self.uv)
+        if self.cfg.stereo_erode_cells:  # block matching fattens the nearer side of every edge by about a block
+            import cv2
+
+            k = 2 * self.cfg.stereo_erode_cells + 1
+            keep = cv2.erode(keep.reshape(self.grid).astype(np.uint8), np.ones((k, k), np.uint8)).ravel().astype(bool)
+        return z, sig, keep
+
+    def voxel_mesh(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """Cubes of the voxels that stereo sees solid: points of at least ``stereo_min_frames`` frames fall in
+        them, and no more frames see through them (their stereo depth lies beyond the voxel) than see them. The
+        second rule carves the halo that block matching puts round a canopy's edge (the background's pixels take
+        the foreground's disparity) and the odd false match that repeats in similar pairs."""
+        import trimesh
+
+        empty = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0)
+        frames = [i for i in range(len(self.names)) if self.reg[i]]
+        use = frames[:: max(1, int(np.ceil(len(frames) / self.cfg.stereo_max_frames)))]
+        Z, SIG, pts, who = {}, {}, [], []
+        for i in progress(use, "stereo structure"):
+            z, sig, keep = self.stereo(i)
+            Z[i], SIG[i] = z.astype(np.float32), sig.astype(np.float32)
+            X = (self.rays[keep] * z[keep, None] - self.t[i]) @ self.R[i]
+            pts.append(X), who.append(np.full(len(X), i))
+        if not pts or not sum(len(x) for x in pts):
+            return empty
+        X, who = np.vstack(pts), np.concatenate(who)
+        size = self.cfg.stereo_voxel_m
+        vox, inv = np.unique(np.floor(X / size).astype(np.int64), axis=0, return_inverse=True)
+        pairs = np.unique(np.column_stack([inv.ravel(), who]), axis=0)  # (voxel, frame) once each
+        seen_by = np.bincount(pairs[:, 0], minlength=len(vox))
+        vox = vox[seen_by >= self.cfg.stereo_min_frames]
+        if not len(vox):
+            return empty
+        centres = (vox + 0.5) * size
+        hits, through = np.zeros(len(vox), int), np.zeros(len(vox), int)
+        gw = len(np.unique(self.uv[:, 0]))
+        step = float(self.uv[1, 0] - self.uv[0, 0])
+        gh = len(self.uv) // gw
+        for i in use:
+            Xc = centres @ self.R[i].T + self.t[i]
+            zc = Xc[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = self.K[0, 0] * Xc[:, 0] / zc + self.K[0, 2]
+                v = self.K[1, 1] * Xc[:, 1] / zc + self.K[1, 2]
+            col, row = np.floor(u / step).astype(int), np.floor(v / step).astype(int)
+            ok = (zc > 0) & (col >= 0) & (col < gw) & (row >= 0) & (row < gh)
+            k = row[ok] * gw + col[ok]
+            z, sig = Z[i][k], SIG[i][k]
+            tol = np.maximum(size, self.p.sigma_k * sig)
+            with np.errstate(invalid="ignore"):
+                hits[np.flatnonzero(ok)[np.abs(z - zc[ok]) <= tol]] += 1
+                through[np.flatnonzero(ok)[z > zc[ok] + tol]] += 1
+        vox = vox[(hits >= self.cfg.stereo_min_frames) & (through <= self.cfg.stereo_through_share * hits)]
+        if not len(vox):
+            return empty
+        box = trimesh.creation.box(extents=[self.cfg.stereo_cube_share * size] * 3)
+        bv, bf = np.asarray(box.vertices), np.asarray(box.faces)
+        V = ((vox + 0.5) * size)[:, None, :] + bv[None]
+        F = bf[None] + (np.arange(len(vox)) * len(bv))[:, None, None]
+        return V.reshape(-1, 3).astype(np.float32), F.reshape(-1, 3).astype(np.int32), len(vox)
+
+
 def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     import trimesh
 
@@ -197,6 +356,13 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     reg = [i for i, r in enumerate(poses["registered"]) if r]
     i0 = reg[0]
     K = intrinsics_matrix(poses["fx"][i0], poses["fy"][i0], poses["cx"][i0], poses["cy"][i0])
+    n_voxels = 0
+    if cfg.stereo:
+        S_pts, _ = structure_points(layout, cfg)
+        top = float(np.percentile(S_pts[:, 2], 99.5)) if len(S_pts) >= 20 else np.inf
+        fused = StereoStructure(layout, m, frames, poses, K, cfg, max_height_m=top + cfg.stereo_height_margin_m)
+        Vv, Fv, n_voxels = fused.voxel_mesh()
+        V, F = np.vstack([V, Vv]).astype(np.float32), np.vstack([F, Fv + len(V)]).astype(np.int32)
     baker = Baker(V, F, cfg, K, W, Hh)
 
     work = layout.work("depth")

@@ -1,0 +1,125 @@
+"""Dense structure from a registered neighbour: rectified two-view stereo (OpenCV's semi-global matching).
+
+Sparse SfM points make a canopy solid only where the camera saw it long and from many sides; a drone that
+passes a tree in a few seconds, or hovers high above it, leaves a handful of noisy points. Every frame has
+registered neighbours, though: with a partner at a useful baseline, rectification and SGBM give a depth for
+most textured pixels, and a pixel whose depth lies well in front of the ground (more than the stereo's own
+uncertainty, and higher than ``min_height_m`` above the ground) is structure in that frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class StereoParams:
+    target_angle_deg: float = 5.0
+    """Wanted triangulation angle at the ground (baseline / ground range): depth noise falls with it, matching
+    gets harder with it; a few degrees is what aerial stereo pairs use."""
+    min_angle_deg: float = 1.5
+    """No partner with less than this: its depths would be noisier than the structure it should find."""
+    max_offset_frames: int = 40
+    """Partners are searched this many frames either side."""
+    max_axis_angle_deg: float = 25.0
+    """The partner's optical axis turned at most this far from the frame's (rectification distorts beyond)."""
+    work_width: int = 640
+    """Stereo runs on images scaled to at most this width."""
+    disparity_sigma_px: float = 0.5
+    """Disparity error assumed for a depth's uncertainty (SGBM is sub-pixel where it matches: on a generated
+    hover the depths of canopies erred by 1 %, a third of a pixel)."""
+    sigma_k: float = 2.0
+    """A pixel is structure when its depth is in front of the ground by more than this many sigmas ..."""
+    min_height_m: float = 1.0
+    """... and its 3D point lies higher than this above the ground (a vehicle's roof is masked by its box)."""
+    block: int = 5
+    """SGBM block size (odd, pixels of the working image)."""
+
+
+def partner(i: int, C: np.ndarray, axes: np.ndarray, reg: np.ndarray, range_m: float, p: StereoParams) -> int | None:
+    """The registered frame near i whose baseline gives the triangulation angle closest to the target."""
+    best, best_cost = None, np.inf
+    lo, hi = max(0, i - p.max_offset_frames), min(len(C), i + p.max_offset_frames + 1)
+    for j in range(lo, hi):
+        if j == i or not reg[j]:
+            continue
+        ang = np.rad2deg(np.linalg.norm(C[j] - C[i]) / max(range_m, 1e-6))
+        if ang < p.min_angle_deg:
+            continue
+        if np.rad2deg(np.arccos(np.clip(axes[i] @ axes[j], -1, 1))) > p.max_axis_angle_deg:
+            continue
+        cost = abs(np.log(ang / p.target_angle_deg)) + 0.002 * abs(j - i)
+        if cost < best_cost:
+            best, best_cost = j, cost
+    return best
+
+
+def _rectifier(K: np.ndarray, Ri: np.ndarray, Ci: np.ndarray, Cj: np.ndarray, size: tuple[int, int],
+               max_area: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], float]:
+    """A rectified camera shared by both frames: x along the baseline (so disparities run along rows and frame
+    i is the left image), z as close to frame i's optical axis as that allows, a principal point and size that
+    hold all of frame i's image. Returns R_rect (world -> rectified), K_rect, the homography of frame i, the
+    size and the baseline. (OpenCV's stereoRectify keeps only part of the image when the baseline has a large
+    component along the optical axis, as on a forward flight with the camera pitched down.)"""
+    b = Cj - Ci
+    B = float(np.linalg.norm(b))
+    x = b / B
+    z0 = Ri[2]
+    z = z0 - (z0 @ x) * x
+    z /= np.linalg.norm(z)
+    y = np.cross(z, x)
+    Rr = np.stack([x, y, z])
+    W, H = size
+    corners = np.array([[0, 0], [W, 0], [0, H], [W, H], [W / 2, 0], [W / 2, H], [0, H / 2], [W, H / 2]], float)
+    rays = np.column_stack([(corners[:, 0] - K[0, 2]) / K[0, 0], (corners[:, 1] - K[1, 2]) / K[1, 1], np.ones(8)])
+    d = rays @ Ri @ Rr.T  # directions in the rectified frame
+    p = d[:, :2] / d[:, 2:]
+    lo, hi = p.min(0), p.max(0)
+    f = float(K[0, 0])
+    area = (hi - lo).prod() * f * f
+    if area > max_area:
+        f *= np.sqrt(max_area / area)
+    Kr = np.array([[f, 0, -lo[0] * f], [0, f, -lo[1] * f], [0, 0, 1.0]])
+    out = (int(np.ceil((hi[0] - lo[0]) * f)) + 1, int(np.ceil((hi[1] - lo[1]) * f)) + 1)
+    Hi = Kr @ Rr @ Ri.T @ np.linalg.inv(K)
+    return Rr, Kr, Hi, out, B
+
+
+def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj, uv: np.ndarray,
+             p: StereoParams) -> tuple[np.ndarray, np.ndarray]:
+    """z-depth (camera i) and its sigma at pixels uv of frame i from the pair (i, j); NaN where no match."""
+    H, W = img_i.shape[:2]
+    s = min(1.0, p.work_width / W)
+    size = (int(round(W * s)), int(round(H * s)))
+    Ks = K.copy()
+    Ks[:2] *= s
+    gi = cv2.resize(cv2.cvtColor(img_i, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_AREA)
+    gj = cv2.resize(cv2.cvtColor(img_j, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_AREA)
+    Ci, Cj = -Ri.T @ ti, -Rj.T @ tj
+    Rr, Kr, Hi, out, B = _rectifier(Ks, Ri, Ci, Cj, size, 2.5 * size[0] * size[1])
+    Hj = Kr @ Rr @ Rj.T @ np.linalg.inv(Ks)
+    r1 = cv2.warpPerspective(gi, Hi, out, flags=cv2.INTER_LINEAR)
+    r2 = cv2.warpPerspective(gj, Hj, out, flags=cv2.INTER_LINEAR)
+    f = float(Kr[0, 0])
+    n_d = 16 * int(np.clip(np.ceil(f * B / 8.0 / 16), 2, 12))  # up to f·B / 8 m: structure 8 m from the camera
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=n_d, blockSize=p.block, P1=8 * p.block ** 2,
+                                 P2=32 * p.block ** 2, disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=60,
+                                 speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM)
+    disp = sgbm.compute(r1, r2).astype(np.float32) / 16.0
+    q = np.column_stack([uv * s, np.ones(len(uv))]) @ Hi.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ur, vr = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+    ok = (q[:, 2] > 0) & (ur >= 0) & (ur < out[0] - 1) & (vr >= 0) & (vr < out[1] - 1)
+    d = np.full(len(uv), np.nan, np.float32)
+    d[ok] = disp[vr[ok].astype(int), ur[ok].astype(int)]
+    d[d <= 0.5] = np.nan
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Zr = f * B / d
+        Xr = np.column_stack([(ur - Kr[0, 2]) / f * Zr, (vr - Kr[1, 2]) / f * Zr, Zr])
+        Xw = Ci + Xr @ Rr
+        z = Xw @ Ri[2] + ti[2]
+        sigma = Zr ** 2 * p.disparity_sigma_px / (f * B) * (z / Zr)
+    return z, sigma
