@@ -3,11 +3,13 @@
 The ground is dense and exact: pixel -> ground plane (SPEC eqs. 4-6). Above it,
 the filtered cloud's above-ground points are clustered (DBSCAN) and each
 cluster becomes a solid convex hull (trees, buildings), written as
-``depth/structure.ply`` and ray-cast per frame with Open3D. Points seen in only two
-images are left out; pieces with few points, above vehicle height and well fitted
-(a canopy seen in part, at the image border) are grown instead of shrunk. (A height field of
-columns was tried first: on the tiny sequence it marked 11 % of pure ground
-as structure at 83 % structure recall; hulls gave 3 % at 75 %.)
+``depth/structure.ply`` and ray-cast per frame with Open3D; points seen in only two
+images are left out. Two-view stereo with registered neighbours adds what the
+sparse points miss (``StereoStructure``: voxels that several frames see solid).
+(A height field of columns was tried first: on the tiny sequence it marked 11 %
+of pure ground as structure at 83 % structure recall; hulls gave 3 % at 75 %. A
+rule that grew pieces of fewer than 40 points, measured on seq1 alone, went when
+stereo came: seq1 96.2 / 3.10 -> 95.8 / 2.99 % structure marked / ground marked.)
 Frames are baked on a grid of one ray per stride x stride pixels; the reader
 (``aatrack_core.depth``) recomputes ground depth exactly at any pixel.
 """
@@ -54,21 +56,6 @@ class Config:
     """Structure points seen in fewer images are left out: two-view points are poorly constrained (on seq1 the
     two clusters made of them floated 16-18 m up, three times nearer the camera than the surface they belonged to,
     and hid cars on the road; on its own the rule moves seq1's occlusion F1 from 0.822 to 0.824)."""
-    sparse_points: int = 40
-    """A piece with fewer points than this is an object seen only in part (a canopy at the image border, in view
-    for a few seconds): its points cover less than the object, so its hull is grown by ``grow_sparse_m`` instead
-    of shrunk by ``grow_m`` ..."""
-    grow_sparse_m: float = 0.25
-    """... by this much (occlusion F1 seq0 / seq1 of the tracks stage, measured against the generated truth:
-    0.25 m 0.902 / 0.910; before, sparse pieces shrunk like the others, 0.902 / 0.822; with 60 points instead of
-    40: kept as they are 0.900 / 0.873, grown 0.15 m 0.899 / 0.905, 0.25 m 0.899 / 0.910, 0.5 m 0.895 / 0.910) ..."""
-    sparse_min_height_m: float = 3.2
-    """... when it lies above the tallest vehicle (its lowest tenth of points higher than this: a vehicle that
-    waited long enough to be reconstructed must not grow over the road) ..."""
-    sparse_max_error_px: float = 1.0
-    """... and its points fit their images well (median reprojection error below this: a piece floating in front
-    of a tree, triangulated from a passing vehicle, had 1.14 px against 0.3-0.7 px on real canopies). Seq1 with
-    0.5 m and 60 points: neither rule 0.661, the height rule alone 0.675, both 0.910."""
     structure_label_m: float = 0.5
     """A ray's first hit counts as structure when it is this far nearer than the ground."""
     max_ground_range_m: float = 400.0
@@ -115,13 +102,12 @@ def inputs(layout: Layout, m: mf.Manifest, cfg: Config) -> list[Path]:
     return [layout.detections, *(images / n for n in names)]
 
 
-def structure_mesh(xyz: np.ndarray, error: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, int]:
+def structure_mesh(xyz: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, int]:
     """Solid surfaces for the structure above the ground: one convex hull per DBSCAN cluster of above-ground points.
 
     Tree canopies and buildings are close to convex, so a hull makes a canopy solid where the sparse cloud
     has only its surface points; separate trees stay separate as long as their points are further than
-    ``cluster_eps_m`` apart. ``error`` (the points' reprojection errors) lets sparse pieces grow (see
-    ``Config.sparse_points``). Returns vertices, triangles and the number of clusters.
+    ``cluster_eps_m`` apart. Returns vertices, triangles and the number of clusters.
     """
     from scipy.spatial import ConvexHull, QhullError
 
@@ -129,7 +115,6 @@ def structure_mesh(xyz: np.ndarray, error: np.ndarray, cfg: Config) -> tuple[np.
 
     above = xyz[:, 2] > cfg.min_height_m
     S = xyz[above]
-    err = np.asarray(error)[above]
     if len(S) < 4:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(S))
@@ -156,9 +141,7 @@ def structure_mesh(xyz: np.ndarray, error: np.ndarray, cfg: Config) -> tuple[np.
         except QhullError:  # flat or degenerate cluster
             continue
         v = P[h.vertices]
-        sparse = (len(P) < cfg.sparse_points and np.percentile(P[:, 2], 10) > cfg.sparse_min_height_m
-                  and np.median(err[ix]) < cfg.sparse_max_error_px)
-        grow = cfg.grow_sparse_m if sparse else cfg.grow_m
+        grow = cfg.grow_m
         if grow:
             d = v - P.mean(0)
             v = v + grow * d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-6)
@@ -173,11 +156,11 @@ def structure_mesh(xyz: np.ndarray, error: np.ndarray, cfg: Config) -> tuple[np.
     return np.vstack(V).astype(np.float32), np.vstack(F).astype(np.int32), n
 
 
-def structure_points(layout: Layout, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """The cloud's kept points seen in at least ``min_track_length`` images, and their reprojection errors."""
-    pts = schema.read_parquet(layout.points, "points", columns=["xyz", "status", "track_length", "error"]).to_pydict()
+def structure_points(layout: Layout, cfg: Config) -> np.ndarray:
+    """The cloud's kept points seen in at least ``min_track_length`` images."""
+    pts = schema.read_parquet(layout.points, "points", columns=["xyz", "status", "track_length"]).to_pydict()
     use = (np.array(pts["status"]) == "kept") & (np.array(pts["track_length"]) >= cfg.min_track_length)
-    return np.array(pts["xyz"]).reshape(-1, 3)[use], np.array(pts["error"])[use]
+    return np.array(pts["xyz"]).reshape(-1, 3)[use]
 
 
 class Baker:
@@ -351,14 +334,14 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
     frames = schema.read_parquet(layout.frames, "frames").to_pydict()
     poses = schema.read_parquet(layout.poses, "poses").to_pydict()
-    V, F, n_clusters = structure_mesh(*structure_points(layout, cfg), cfg)
+    V, F, n_clusters = structure_mesh(structure_points(layout, cfg), cfg)
     W, Hh = frames["width"][0], frames["height"][0]
     reg = [i for i, r in enumerate(poses["registered"]) if r]
     i0 = reg[0]
     K = intrinsics_matrix(poses["fx"][i0], poses["fy"][i0], poses["cx"][i0], poses["cy"][i0])
     n_voxels = 0
     if cfg.stereo:
-        S_pts, _ = structure_points(layout, cfg)
+        S_pts = structure_points(layout, cfg)
         top = float(np.percentile(S_pts[:, 2], 99.5)) if len(S_pts) >= 20 else np.inf
         fused = StereoStructure(layout, m, frames, poses, K, cfg, max_height_m=top + cfg.stereo_height_margin_m)
         Vv, Fv, n_voxels = fused.voxel_mesh()

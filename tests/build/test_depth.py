@@ -58,16 +58,13 @@ def _reach(V, centre):
     return float(np.linalg.norm(V - np.asarray(centre), axis=1).max())
 
 
-def test_sparse_high_pieces_grow_and_the_others_shrink():
+def test_hulls_shrink_by_grow_m():
     cfg = depth.Config()
-    for n, z, err, grows in ((30, 6.0, 0.5, True),    # a canopy seen in part: grown
-                             (300, 6.0, 0.5, False),  # a canopy seen well: its outermost (noisiest) points shrunk
-                             (30, 2.6, 0.5, False),   # within vehicle height: a waiting vehicle must not grow
-                             (30, 6.0, 1.5, False)):  # badly fitting points: shrunk
+    for n, z in ((30, 6.0), (300, 6.0), (30, 2.6)):  # every piece: its outermost (noisiest) points pulled in
         c = (0.0, 0.0, z)
         P = _cap(c, n)
         P = P[P[:, 2] > cfg.min_height_m]
-        V, F, k = depth.structure_mesh(P, np.full(len(P), err), cfg)
+        V, F, k = depth.structure_mesh(P, cfg)
         assert k == 1 and len(F)
         reach, pts = _reach(V, P.mean(0)), _reach(P, P.mean(0))
-        assert (reach > pts + 0.2) if grows else (reach < pts - 0.2), (n, z, err, reach, pts)
+        assert abs(reach - (pts + cfg.grow_m)) < 0.05, (n, z, reach, pts)
