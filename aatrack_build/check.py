@@ -195,6 +195,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         truth["tracks"] = k
         for key, lim, ge in (("idf1", cfg.min_idf1, True), ("moving_precision", cfg.min_moving_precision, True),
                              ("moving_recall", cfg.min_moving_recall, True), ("occlusion_f1", cfg.min_occlusion_f1, True)):
+            if k[key] is None:  # undefined: nothing occluded in the truth
+                c.add(f"truth: {key}", True, None, lim, f"no occluded row in the truth; {k['occlusion_false_flags']} "
+                      "rows flagged", enforce=t)
+                continue
             c.add(f"truth: {key}", k[key] >= lim, k[key], lim, enforce=t)
     pics = {}
     if di is not None and tr is not None and not c.failed():

@@ -163,11 +163,14 @@ def tracks(layout: Layout) -> dict:
         tp += occ and true_occ
         fp += occ and not true_occ
         fn += (not occ) and true_occ
-    f1 = 2 * tp / max(2 * tp + fp + fn, 1)
+    # with no occluded row in the truth the F1 score is undefined (any false flag would make it 0): None, and the
+    # false flags are counted beside it
+    f1 = 2 * tp / max(2 * tp + fp + fn, 1) if tp + fn else None
     occ_objects = {o for o in truth_moving if any(vis.get((o, f), 1) < 0.9 for f in range(10 ** 4) if (o, f) in vis)}
     return {
         "idf1": idf1, "moving_precision": precision, "moving_recall": recall,
         "occlusion_f1": f1, "occlusion_precision": tp / max(tp + fp, 1), "occlusion_recall": tp / max(tp + fn, 1),
+        "occlusion_false_flags": fp, "occlusion_true_rows": tp + fn,
         "tracks": len(tids), "tracks_occluded": len({t for t, o in zip(tr["track_id"], tr["occluded"]) if o}),
         "truth_moving_objects": len(truth_moving), "truth_occluded_objects": len(occ_objects),
     }

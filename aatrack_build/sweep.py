@@ -104,7 +104,7 @@ def collect(root: Path, seed_list: list[int]) -> dict:
                 row["figures"][short] = v
                 if ok is False:
                     row["misses"].append(short)
-                if v is None:
+                if v is None and ok is not True:
                     row["misses"].append(f"{short} (not measured)")
         else:
             log = root / "sweep" / "logs" / f"{name}.log"
@@ -164,7 +164,8 @@ def write_report(rep: dict, out: Path) -> list[Path]:
         for stat in ("median", "worst"):
             lines.append(f"| {stat} ({part}) | | | | | | | | " + " | ".join(
                 _fmt(rep["summary"].get(s, {}).get(part, {}).get(stat)) for s in shorts) + " |")
-    lines += ["", "Bold: the figure misses its bar.", ""]
+    lines += ["", "Bold: the figure misses its bar. —: not defined (occlusion F1 with nothing occluded in the truth: "
+              "its false flags are in report.json).", ""]
     missed = [(r["name"], r["misses"]) for r in rep["variants"] if r["built"] and r["misses"]]
     failed = [r["name"] for r in rep["variants"] if not r["built"]]
     lines.append(f"{sum(1 for r in rep['variants'] if r['built'] and not r['misses'])} of {len(rep['variants'])} "

@@ -1,0 +1,65 @@
+"""Two-view stereo: the rectification puts both views of a point on one row, and the depths match the truth."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from aatrack_build import depth, stereo
+from aatrack_build.synth.camera import rotation
+from aatrack_core import manifest as mf
+from aatrack_core import schema
+from aatrack_core.geometry import intrinsics_matrix, project
+
+
+def test_rectification_puts_both_views_on_one_row_even_for_a_forward_baseline():
+    K = intrinsics_matrix(300.0, 300.0, 320.0, 180.0)
+    Ri = rotation(0.3, np.deg2rad(45))  # pitched 45 degrees down, flying along its heading: baseline half along z
+    Rj = rotation(0.32, np.deg2rad(46))
+    Ci, Cj = np.array([0.0, 0.0, 40.0]), np.array([3.5 * np.cos(0.3), 3.5 * np.sin(0.3), 40.2])
+    ti, tj = -Ri @ Ci, -Rj @ Cj
+    rng = np.random.default_rng(0)
+    X = Ci + 40 * Ri[2] + rng.normal(0, 6, (200, 3))  # points around the view's centre
+    ui, zi = project(K, Ri, ti, X)
+    uj, _ = project(K, Rj, tj, X)
+    Rr, Kr, Hi, size, B = stereo._rectifier(K, Ri, Ci, Cj, (640, 360), 2.5 * 640 * 360)
+    Hj = Kr @ Rr @ Rj.T @ np.linalg.inv(K)
+
+    def warp(H, u):
+        q = np.column_stack([u, np.ones(len(u))]) @ H.T
+        return q[:, :2] / q[:, 2:]
+
+    a, b = warp(Hi, ui), warp(Hj, uj)
+    assert np.abs(a[:, 1] - b[:, 1]).max() < 1e-6  # same row
+    Zr = (X - Ci) @ Rr[2]
+    np.testing.assert_allclose(a[:, 0] - b[:, 0], Kr[0, 0] * B / Zr, rtol=1e-9)  # disparity > 0: frame i is left
+    assert B == np.linalg.norm(Cj - Ci)
+    inside = (ui[:, 0] >= 0) & (ui[:, 0] < 640) & (ui[:, 1] >= 0) & (ui[:, 1] < 360)
+    assert inside.sum() > 50 and ((a[inside] >= -1) & (a[inside] <= np.array(size) + 1)).all()  # all of frame i kept
+
+
+def test_stereo_depth_of_the_tiny_sequence_against_its_truth(tiny_build):
+    """Measured on the sweep's variants: canopies' depths erred by about 1 % (median); the bar is three times that."""
+    lay = tiny_build.layout
+    frames = schema.read_parquet(lay.frames, "frames").to_pydict()
+    poses = schema.read_parquet(lay.poses, "poses").to_pydict()
+    K = intrinsics_matrix(poses["fx"][0], poses["fy"][0], poses["cx"][0], poses["cy"][0])
+    S = depth.StereoStructure(lay, mf.load("tiny"), frames, poses, K, depth.Config())
+    cam = json.loads((lay.truth / "camera.json").read_text())
+    st = cam["depth_stride"]
+    errs, n_struct = [], 0
+    for i in (5, 20, 35):
+        z, sig, keep = S.stereo(i)
+        with np.load(lay.truth / "depth" / f"{i:06d}.npz") as t:
+            dt = t["depth"].astype(float)
+        r = np.clip((S.uv[:, 1] // st).astype(int), 0, dt.shape[0] - 1)
+        c = np.clip((S.uv[:, 0] // st).astype(int), 0, dt.shape[1] - 1)
+        truth = dt[r, c]
+        ok = np.isfinite(z) & (truth > 0)
+        errs.append(np.abs(z[ok] - truth[ok]) / truth[ok])
+        n_struct += int(keep.sum())
+    e = np.concatenate(errs)
+    assert len(e) > 0.3 * 3 * len(S.uv)  # most of the image matched
+    assert np.median(e) < 0.03
+    assert n_struct > 100  # tiny's central tree is found
