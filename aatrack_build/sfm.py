@@ -40,7 +40,12 @@ class Config:
     is off by a few percent (the generator's variants by up to 3 %), and a focal length fixed at the wrong value
     bends the metric frame (3.5 % camera error of the altitude on a forward flight with a 3.2 % error). It is
     weakly constrained on flat ground seen from straight above; ``sfm/report.json`` gives the prior and the
-    estimate."""
+    estimate ..."""
+    max_focal_change: float = 0.05
+    """... and a refined focal length more than this fraction away from the prior is rejected (the model is
+    mapped again with the prior fixed): a lens's stated field of view errs by a few percent, so a larger move is
+    the weakly constrained direction of a nearly flat scene, not the lens. On forward flights of the sweep the
+    refinement went 8-12 % the wrong way (the altitude scale then erred by 3-6 %, the GPS scale by 0.3 %)."""
     max_features: int = 1600
     """SIFT features per image."""
     first_octave: int = 0
@@ -157,17 +162,17 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             phases.update(match=True, timing=timing)
             atomic_write_text(work / "phases.json", json.dumps(phases))
         t0 = time.time()
-        maps = work / "maps"
-        remove(maps)
-        bar = iter(progress(range(len(names)), "sfm: registering frames"))
-        next(bar, None)
-        models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
-            threads=cfg.map_threads, refine_focal=cfg.refine_focal, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
-            init_min_tri_angle_deg=cfg.init_min_tri_angle_deg, global_ba_function_tolerance=cfg.global_ba_function_tolerance,
-            global_ba_iterations=cfg.global_ba_iterations, global_ba_refinements=cfg.global_ba_refinements,
-            ignore_redundant_points=cfg.ignore_redundant_points), on_image=lambda: next(bar, None))
-        for _ in bar:
-            pass
+        prior = camera_params(cfg, W, H)[0]
+        models = _map(cfg, db, image_dir, work / "maps", len(names), cfg.refine_focal)
+        rejected = None
+        rec0, _ = colmap.largest(models)
+        if cfg.refine_focal and rec0 is not None:
+            change = float(next(iter(rec0.cameras.values())).params[0]) / prior - 1
+            if abs(change) > cfg.max_focal_change:
+                rejected = 100 * change
+                info(f"  sfm: the refined focal length moved {rejected:+.1f} % from the prior (more than "
+                     f"{100 * cfg.max_focal_change:.0f} %): mapping again with it fixed")
+                models = _map(cfg, db, image_dir, work / "maps", len(names), False)
         timing["map_s"] = time.time() - t0
 
     rec, others = colmap.largest(models)
@@ -187,6 +192,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                    "params": list(map(float, next(iter(rec.cameras.values())).params))},
         "focal_prior_px": camera_params(cfg, W, H)[0],
         "focal_change_pct": 100 * (float(next(iter(rec.cameras.values())).params[0]) / camera_params(cfg, W, H)[0] - 1),
+        "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": phases.get("masked_fraction"),
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
@@ -228,6 +234,22 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         msg += f"; unregistered frames: {_ranges(report['unregistered_frames'])}"
     info(msg)
     return layout.sfm
+
+
+def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, n: int, refine_focal: bool) -> dict:
+    from . import colmap
+
+    remove(maps)
+    bar = iter(progress(range(n), "sfm: registering frames"))
+    next(bar, None)
+    models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
+        threads=cfg.map_threads, refine_focal=refine_focal, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
+        init_min_tri_angle_deg=cfg.init_min_tri_angle_deg, global_ba_function_tolerance=cfg.global_ba_function_tolerance,
+        global_ba_iterations=cfg.global_ba_iterations, global_ba_refinements=cfg.global_ba_refinements,
+        ignore_redundant_points=cfg.ignore_redundant_points), on_image=lambda: next(bar, None))
+    for _ in bar:
+        pass
+    return models
 
 
 def _ranges(ix: list[int]) -> str:
