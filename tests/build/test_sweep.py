@@ -17,9 +17,12 @@ def test_the_sweep_builds_checks_and_reports_a_random_variant(tmp_path):
     assert row["built"] and row["scene"] == draw(seed)["scene"] and row["half"] == "held-out"
     # every bar's figure is measured, and the summary of one variant is that variant
     assert set(row["figures"]) == {short for _, short, _ in sweep.BARS}
-    assert all(v is not None for v in row["figures"].values())
+    q = json.loads((tmp_path / f"sweep_{seed}" / "quality.json").read_text())
+    undefined = {"occlusion F1"} if q["truth"]["tracks"]["occlusion_true_rows"] == 0 else set()
+    assert all((v is None) == (k in undefined) for k, v in row["figures"].items())
     for short, v in row["figures"].items():
-        assert rep["summary"][short]["all"]["median"] == v == rep["summary"][short]["held-out"]["worst"]
+        if v is not None:
+            assert rep["summary"][short]["all"]["median"] == v == rep["summary"][short]["held-out"]["worst"]
     # the manifest carries only what a user knows: the nominal field of view, not the rendered focal error
     man = (tmp_path / "sweep" / "manifests" / f"sweep_{seed}.toml").read_text()
     assert "focal_error" not in man and f"hfov_deg = {draw(seed)['hfov_deg']:.2f}" in man
