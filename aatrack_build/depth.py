@@ -60,6 +60,13 @@ class Config:
     """A ray's first hit counts as structure when it is this far nearer than the ground."""
     max_ground_range_m: float = 400.0
     """Ground farther than this from the camera is marked invalid."""
+    hulls: bool = True
+    """Make the sparse points' clusters solid as convex hulls (see ``structure_mesh``) ..."""
+    hull_low_cut: float = 0.3
+    """... each from its points above the piece's lowest 30 %: the trunk's points pulled a canopy's hull down into
+    a cone that covered the ground seen under the canopy. Structure marked % / ground marked structure %, no cut
+    -> 0.1 -> 0.3: seq0 97.1 / 4.20 -> 96.6 / 3.08 -> 95.7 / 2.21; the tune half's worst recall 79.7 -> 79.7 ->
+    79.5 (seed 5004), seed 5002 88.7 -> 87.4 -> 84.9; their false structure unchanged within 0.1."""
     stereo: bool = True
     """Add the structure that two-view stereo with registered neighbours finds (``StereoStructure``,
     ``stereo.StereoParams``) to the solid hulls of the sparse points; vehicles' boxes are left out of it."""
@@ -134,6 +141,8 @@ def structure_mesh(xyz: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray
     V, F, off, n = [], [], 0, 0
     for ix in pieces:
         P = S[ix]
+        if cfg.hull_low_cut:  # a canopy's hull, not the cone down to its trunk: ground under it stays ground
+            P = P[P[:, 2] >= np.percentile(P[:, 2], 100 * cfg.hull_low_cut)]
         if len(P) < 4:
             continue
         try:
@@ -334,7 +343,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
     frames = schema.read_parquet(layout.frames, "frames").to_pydict()
     poses = schema.read_parquet(layout.poses, "poses").to_pydict()
-    V, F, n_clusters = structure_mesh(structure_points(layout, cfg), cfg)
+    V, F, n_clusters = structure_mesh(structure_points(layout, cfg), cfg) if cfg.hulls else (
+        np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0)
     W, Hh = frames["width"][0], frames["height"][0]
     reg = [i for i, r in enumerate(poses["registered"]) if r]
     i0 = reg[0]
