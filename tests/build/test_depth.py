@@ -66,5 +66,7 @@ def test_hulls_shrink_by_grow_m():
         P = P[P[:, 2] > cfg.min_height_m]
         V, F, k = depth.structure_mesh(P, cfg)
         assert k == 1 and len(F)
-        reach, pts = _reach(V, P.mean(0)), _reach(P, P.mean(0))
+        used = P[P[:, 2] >= np.percentile(P[:, 2], 100 * cfg.hull_low_cut)]  # the lowest points (a trunk) left out
+        assert V[:, 2].min() >= used[:, 2].min() - 1e-3
+        reach, pts = _reach(V, used.mean(0)), _reach(used, used.mean(0))
         assert abs(reach - (pts + cfg.grow_m)) < 0.05, (n, z, reach, pts)
