@@ -28,7 +28,8 @@ CODE = ("aatrack_build.quality", "aatrack_build.pictures")
 class Config:
     min_registered_fraction: float = 0.98
     max_reproj_error_px: float = 1.5
-    min_plane_inlier_ratio: float = 0.1
+    min_plane_inlier_ratio: float = 0.05
+    """As the cloud stage's bar (``cloud.Config.min_inlier_ratio``): a wooded scene's ground has few points."""
     max_plane_rms_frac: float = 0.02
     """The ground plane's inliers lie within this fraction of the median camera height of it (RMS): 0.5 m at
     25 m. How well the ground is measured follows the triangulation geometry (a hover's short baselines give

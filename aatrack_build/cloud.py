@@ -55,12 +55,10 @@ class Config:
     max_gps_residual_m: float = 15.0
     """Fail when camera centres and GPS disagree by more than this (RMS) after the fit."""
     vehicle_share: float = 0.5
-    """A point observed inside (dilated) detection boxes in more than this share of its observations is a vehicle
-    the extraction masks missed (a box the detector did not give in some frames), not static structure. Half: the
-    majority of the images that made the point say what it is; no rule depends on how long a point was in view."""
-    vehicle_margin_frac: float = 0.1
-    """Box dilation for that test, as for the SfM masks (``vehicle_mask.Margin``) ..."""
-    vehicle_margin_px: float = 4.0
+    """A point observed inside detection boxes (dilated as for the SfM masks, ``vehicle_mask.Margin``) in more
+    than this share of its observations is a vehicle the extraction masks missed (a box the detector did not give
+    in some frames), not static structure. Half: the majority of the images that made the point say what it is;
+    no rule depends on how long a point was in view."""
     seed: int = 0
 
 
@@ -89,7 +87,7 @@ def lowest_plane(xyz: np.ndarray, cams: np.ndarray, threshold: float, iterations
     or built-up scene can be the canopies' or the roofs' layer (86 % of one variant's points lay above 1 m); a
     candidate with more than ``max_below`` of the points under it by more than twice the inlier distance is the
     top of something, and the search goes on among the points under it (on two generated variants the second or
-third candidate was the ground; the first lay 6-8 m up, in the canopies). Returns the plane (normal towards the
+    third candidate was the ground; the first lay 6-8 m up, in the canopies). Returns the plane (normal towards the
     cameras) and the inlier mask over ``xyz``."""
     cand = np.arange(len(xyz))
     for _ in range(rounds):
@@ -137,8 +135,11 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     h0 = np.abs(C @ plane0[:3] + plane0[3])
     h_med = float(np.median(h0))
 
+    obs = colmap.observations(rec, pts["point_id"])
+    index = {n: i for i, n in enumerate(frames["image_name"])}
+    obs["frame"] = np.array([index[n] for n in obs["image_name"]], int)
     status = np.array(["kept"] * len(xyz), dtype=object)
-    status[_in_vehicle_boxes(rec, pts["point_id"], frames, layout, cfg)] = "vehicle"
+    status[_in_vehicle_boxes(obs, len(xyz), frames, layout, cfg)] = "vehicle"
     dcam, _ = cKDTree(C).query(xyz)
     status[(status == "kept") & (dcam < cfg.near_camera_frac * h_med)] = "near_camera"
     live = status == "kept"
@@ -146,7 +147,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     idx = np.flatnonzero(live)
     status[idx[~st]] = "statistical"
     live = status == "kept"
-    noise = point_noise(rec, pts, poses, xyz)
+    noise = point_noise(obs, pts, poses, xyz)
     low = np.isfinite(noise) & (np.abs(xyz @ plane0[:3] + plane0[3]) < 0.1 * h_med)
     threshold = max(cfg.ransac_threshold_frac * h_med, cfg.ransac_noise_k * float(np.median(noise[low]))
                     if low.sum() >= 10 else 0.0)
@@ -240,17 +241,14 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     return layout.ground_plane
 
 
-def point_noise(rec, pts: dict, poses: dict, xyz: np.ndarray) -> np.ndarray:
+def point_noise(obs: dict, pts: dict, poses: dict, xyz: np.ndarray) -> np.ndarray:
     """Expected error (model units) of every point along its rays: Z² σ / (f B), B the distance between the first
-    and the last camera that see it, Z its range from them, σ its reprojection error (at least 0.3 px)."""
-    from . import colmap
-
+    and the last camera that see it, Z its range from them, σ its reprojection error (at least 0.3 px).
+    ``obs``: the points' observations (``colmap.observations`` with each one's frame index)."""
     reg = np.array(poses["registered"])
     C = np.array(poses["centre"])
     f = float(np.nanmedian(np.array(poses["fx"], float)))
-    obs = colmap.observations(rec, pts["point_id"])
-    index = {n: i for i, n in enumerate(poses["image_name"])}
-    fr = np.array([index[n] for n in obs["image_name"]], int)
+    fr = obs["frame"]
     first = np.full(len(xyz), np.iinfo(np.int64).max)
     last = np.full(len(xyz), -1)
     np.minimum.at(first, obs["row"], fr)
@@ -273,20 +271,14 @@ def refine_weighted(xyz: np.ndarray, noise: np.ndarray) -> np.ndarray:
     return np.r_[n, -n @ c]
 
 
-def _in_vehicle_boxes(rec, point_ids: np.ndarray, frames: dict, layout: Layout, cfg: Config) -> np.ndarray:
+def _in_vehicle_boxes(obs: dict, n_points: int, frames: dict, layout: Layout, cfg: Config) -> np.ndarray:
     """True for points seen inside dilated detection boxes in more than ``cfg.vehicle_share`` of their observations."""
-    from . import colmap, vehicle_mask
+    from . import vehicle_mask
 
     W, H = frames["width"][0], frames["height"][0]
-    boxes = vehicle_mask.boxes_by_frame(layout.detections, len(frames["frame"]),
-                                        vehicle_mask.Margin(cfg.vehicle_margin_frac, cfg.vehicle_margin_px), W, H)
-    obs = colmap.observations(rec, point_ids)
-    index = {n: i for i, n in enumerate(frames["image_name"])}
-    frame = np.array([index[n] for n in obs["image_name"]], int)
-    hit = vehicle_mask.inside(boxes, frame, obs["xy"])
-    n_obs = np.bincount(obs["row"], minlength=len(point_ids))
-    n_hit = np.bincount(obs["row"], weights=hit, minlength=len(point_ids))
-    return n_hit > cfg.vehicle_share * np.maximum(n_obs, 1)
+    boxes = vehicle_mask.boxes_by_frame(layout.detections, len(frames["frame"]), vehicle_mask.Margin(), W, H)
+    hit = vehicle_mask.inside(boxes, obs["frame"], obs["xy"])
+    return vehicle_mask.share_inside(obs["row"], hit, n_points) > cfg.vehicle_share
 
 
 def _write_ply(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:

@@ -60,13 +60,12 @@ class Config:
     """A ray's first hit counts as structure when it is this far nearer than the ground."""
     max_ground_range_m: float = 400.0
     """Ground farther than this from the camera is marked invalid."""
-    hulls: bool = True
-    """Make the sparse points' clusters solid as convex hulls (see ``structure_mesh``) ..."""
     hull_low_cut: float = 0.3
-    """... each from its points above the piece's lowest 30 %: the trunk's points pulled a canopy's hull down into
-    a cone that covered the ground seen under the canopy. Structure marked % / ground marked structure %, no cut
-    -> 0.1 -> 0.3: seq0 97.1 / 4.20 -> 96.6 / 3.08 -> 95.7 / 2.21; the tune half's worst recall 79.7 -> 79.7 ->
-    79.5 (seed 5004), seed 5002 88.7 -> 87.4 -> 84.9; their false structure unchanged within 0.1."""
+    """Each piece's hull is made of its points above its lowest 30 %: the trunk's points pulled a canopy's hull
+    down into a cone that covered the ground seen under the canopy. Structure marked % / ground marked structure
+    %, no cut -> 0.1 -> 0.3: seq0 97.1 / 4.20 -> 96.6 / 3.08 -> 95.7 / 2.21; the tune half's worst recall 79.7
+    -> 79.7 -> 79.5 (seed 5004), seed 5002 88.7 -> 87.4 -> 84.9; their false structure unchanged within 0.1.
+    (Without hulls, stereo alone: seq0 92.4 / 1.66, but seed 5002 78.0 / 0.56: the hulls stay.)"""
     stereo: bool = True
     """Add the structure that two-view stereo with registered neighbours finds (``StereoStructure``,
     ``stereo.StereoParams``) to the solid hulls of the sparse points; vehicles' boxes are left out of it."""
@@ -219,7 +218,7 @@ class StereoStructure:
     """Structure seen by two-view stereo, fused over the sequence into voxels.
 
     Each used frame is matched with a registered neighbour (``stereo.partner``); its pixels in front of the ground
-    by more than the pair's depth uncertainty and more than ``min_height_m`` above it (vehicles' boxes left out)
+    by more than the pair's depth uncertainty and higher than ``min_height_m`` above it (vehicles' boxes left out)
     become world points. A voxel is structure when points of at least ``stereo_min_frames`` frames fall in it: a
     false match repeats rarely across pairs of other geometry, a canopy does. Frames without a partner (a hover
     that barely moves) still get the structure the others saw."""
@@ -241,9 +240,9 @@ class StereoStructure:
         self.axes = np.array([R[2] if R is not None else np.full(3, np.nan) for R in self.R])
         W, H = frames["width"][0], frames["height"][0]
         self.boxes = vehicle_mask.boxes_by_frame(layout.detections, len(self.names), vehicle_mask.Margin(), W, H)
-        step = max(1, int(np.ceil(W / cfg.stereo_grid_width)))
+        self.step = step = max(1, int(np.ceil(W / cfg.stereo_grid_width)))
         u, v = np.meshgrid(np.arange(0, W, step) + step / 2, np.arange(0, H, step) + step / 2)
-        self.grid = u.shape
+        self.grid = u.shape  # (rows, columns)
         self.uv = np.column_stack([u.ravel(), v.ravel()])
         self.rays = np.column_stack([(self.uv[:, 0] - K[0, 2]) / K[0, 0], (self.uv[:, 1] - K[1, 2]) / K[1, 1],
                                      np.ones(len(self.uv))])
@@ -273,7 +272,7 @@ class StereoStructure:
                                  self.uv, self.p)
         X = (self.rays * z[:, None] - self.t[i]) @ self.R[i]
         with np.errstate(invalid="ignore"):
-            keep = (z > 0) & (z < zg - self.p.sigma_k * sig) & (X[:, 2] > self.p.min_height_m) \
+            keep = (z > 0) & (z < zg - self.p.sigma_k * sig) & (X[:, 2] > self.cfg.min_height_m) \
                 & (X[:, 2] < self.max_height_m)
         keep &= ~vehicle_mask.inside(self.boxes, np.full(len(self.uv), i), self.uv)
         if self.cfg.stereo_erode_cells:  # block matching fattens the nearer side of every edge by about a block
@@ -311,9 +310,8 @@ class StereoStructure:
             return empty
         centres = (vox + 0.5) * size
         hits, through = np.zeros(len(vox), int), np.zeros(len(vox), int)
-        gw = len(np.unique(self.uv[:, 0]))
-        step = float(self.uv[1, 0] - self.uv[0, 0])
-        gh = len(self.uv) // gw
+        gh, gw = self.grid
+        step = self.step
         for i in use:
             Xc = centres @ self.R[i].T + self.t[i]
             zc = Xc[:, 2]
@@ -343,15 +341,14 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
     frames = schema.read_parquet(layout.frames, "frames").to_pydict()
     poses = schema.read_parquet(layout.poses, "poses").to_pydict()
-    V, F, n_clusters = structure_mesh(structure_points(layout, cfg), cfg) if cfg.hulls else (
-        np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0)
+    S_pts = structure_points(layout, cfg)
+    V, F, n_clusters = structure_mesh(S_pts, cfg)
     W, Hh = frames["width"][0], frames["height"][0]
     reg = [i for i, r in enumerate(poses["registered"]) if r]
     i0 = reg[0]
     K = intrinsics_matrix(poses["fx"][i0], poses["fy"][i0], poses["cx"][i0], poses["cy"][i0])
     n_voxels = 0
     if cfg.stereo:
-        S_pts = structure_points(layout, cfg)
         top = float(np.percentile(S_pts[:, 2], 99.5)) if len(S_pts) >= 20 else np.inf
         fused = StereoStructure(layout, m, frames, poses, K, cfg, max_height_m=top + cfg.stereo_height_margin_m)
         Vv, Fv, n_voxels = fused.voxel_mesh()

@@ -8,6 +8,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from aatrack_core import schema
+from aatrack_core.geometry import qvec_to_rotmat
 from aatrack_core.layout import Layout
 
 
@@ -39,8 +40,6 @@ def reconstruction(layout: Layout) -> dict:
     e_rig = np.linalg.norm(G @ R2.T + t2 - T, axis=1)
     # the ground's normal as each camera sees it, estimated against true: independent of the path's shape (a
     # rigid fit of a nearly straight forward path leaves its roll about the path free)
-    from aatrack_core.geometry import qvec_to_rotmat
-
     up_est = np.array([qvec_to_rotmat(q)[:, 2] for q in np.array(gnd["qvec"])[reg]])
     up_true = np.array([qvec_to_rotmat(q)[:, 2] for q in np.array(truth["qvec"])[reg]])
     per_frame = np.rad2deg(np.arccos(np.clip(np.einsum("ni,ni->n", up_est, up_true), -1, 1)))
@@ -61,7 +60,6 @@ def reconstruction(layout: Layout) -> dict:
 def depth(layout: Layout, every: int = 1) -> dict:
     """Depth maps against truth depth: ground AbsRel, structure recall, false structure on pure ground."""
     from aatrack_core.depth import DepthMaps
-    from aatrack_core.geometry import qvec_to_rotmat
 
     cam = json.loads((layout.truth / "camera.json").read_text())
     tp = schema.read_parquet(layout.truth / "poses.parquet", "truth_poses").to_pydict()

@@ -44,8 +44,9 @@ class Config:
     max_focal_change: float = 0.05
     """... and a refined focal length more than this fraction away from the prior is rejected (the model is
     mapped again with the prior fixed): a lens's stated field of view errs by a few percent, so a larger move is
-    the weakly constrained direction of a nearly flat scene, not the lens. On forward flights of the sweep the
-    refinement went 8-12 % the wrong way (the altitude scale then erred by 3-6 %, the GPS scale by 0.3 %)."""
+    the weakly constrained direction of a nearly flat scene, not the lens. On two forward flights of the sweep
+    (seeds 5102, 5103) the refined focal length ended 12 % and 8 % off the truth with priors 2.8 % and 2.7 % off
+    (the altitude scale then erred by 3.3 % and 6.2 %, the GPS scale by 0.2 % and 0.3 %)."""
     max_features: int = 1600
     """SIFT features per image."""
     first_octave: int = 0
@@ -79,10 +80,6 @@ class Config:
     mask_vehicles: bool = True
     """Mask the detection boxes (dilated, see ``vehicle_mask.Margin``) out of feature extraction: vehicles, moving
     or parked, give no features, matches or points."""
-    mask_margin_frac: float = 0.1
-    """Dilation of each box by this fraction of its size (see ``vehicle_mask.Margin``) ..."""
-    mask_margin_px: float = 4.0
-    """... plus this many pixels."""
     seed: int = 0
     min_registered_fraction: float = 0.9
     """Fail the stage when fewer frames than this fraction are registered."""
@@ -141,7 +138,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 masks = work / "masks"
                 remove(masks)
                 boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names),
-                                                    vehicle_mask.Margin(cfg.mask_margin_frac, cfg.mask_margin_px), W, H)
+                                                    vehicle_mask.Margin(), W, H)
                 phases["masked_fraction"] = vehicle_mask.write_masks(masks, names, boxes, W, H)
             colmap.import_images(db, image_dir, names, cfg.camera_model, params)
             chunk = 25
@@ -190,8 +187,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "mean_track_length": float(rec.compute_mean_track_length()),
         "camera": {"model": next(iter(rec.cameras.values())).model.name,
                    "params": list(map(float, next(iter(rec.cameras.values())).params))},
-        "focal_prior_px": camera_params(cfg, W, H)[0],
-        "focal_change_pct": 100 * (float(next(iter(rec.cameras.values())).params[0]) / camera_params(cfg, W, H)[0] - 1),
+        "focal_prior_px": prior,
+        "focal_change_pct": 100 * (float(next(iter(rec.cameras.values())).params[0]) / prior - 1),
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": phases.get("masked_fraction"),
     }

@@ -4,7 +4,7 @@ Sparse SfM points make a canopy solid only where the camera saw it long and from
 passes a tree in a few seconds, or hovers high above it, leaves a handful of noisy points. Every frame has
 registered neighbours, though: with a partner at a useful baseline, rectification and SGBM give a depth for
 most textured pixels, and a pixel whose depth lies well in front of the ground (more than the stereo's own
-uncertainty, and higher than ``min_height_m`` above the ground) is structure in that frame.
+uncertainty, and higher than the depth stage's ``min_height_m`` above the ground) is structure in that frame.
 """
 
 from __future__ import annotations
@@ -32,9 +32,8 @@ class StereoParams:
     """Disparity error assumed for a depth's uncertainty (SGBM is sub-pixel where it matches: on a generated
     hover the depths of canopies erred by 1 %, a third of a pixel)."""
     sigma_k: float = 2.0
-    """A pixel is structure when its depth is in front of the ground by more than this many sigmas ..."""
-    min_height_m: float = 1.0
-    """... and its 3D point lies higher than this above the ground (a vehicle's roof is masked by its box)."""
+    """A pixel is structure when its depth is in front of the ground by more than this many sigmas (and its point
+    higher than the depth stage's ``min_height_m`` above the ground)."""
     block: int = 5
     """SGBM block size (odd, pixels of the working image)."""
 

@@ -37,6 +37,10 @@ BARS = (
 )
 
 
+SIGNED = {"scale err %"}
+"""Figures with a sign: their worst is the largest magnitude."""
+
+
 def seeds(n: int, first: int) -> list[int]:
     out, s = [], first
     while len(out) < n:
@@ -82,7 +86,7 @@ def _value(q: dict, name: str):
 def collect(root: Path, seed_list: list[int]) -> dict:
     from .synth import draw
 
-    rows = []
+    rows, limits = [], {}
     for s in seed_list:
         name = f"sweep_{s}"
         qp = root / name / "quality.json"
@@ -102,6 +106,8 @@ def collect(root: Path, seed_list: list[int]) -> dict:
             for check, short, _ in BARS:
                 v, lim, ok = _value(q, check)
                 row["figures"][short] = v
+                if lim is not None:
+                    limits[short] = lim
                 if ok is False:
                     row["misses"].append(short)
                 if v is None and ok is not True:
@@ -113,22 +119,14 @@ def collect(root: Path, seed_list: list[int]) -> dict:
         rows.append(row)
     summary = {}
     for check, short, lower in BARS:
-        limit = None
         for part in ("all", "tune", "held-out"):
             vals = [r["figures"].get(short) for r in rows if r["built"] and (part == "all" or r["half"] == part)]
             vals = [float(v) for v in vals if v is not None]
             if not vals:
                 continue
-            key = abs if "scale" in short else (lambda x: x)
+            key = abs if short in SIGNED else (lambda x: x)
             worst = min(vals, key=key) if lower else max(vals, key=key)
             summary.setdefault(short, {})[part] = {"median": float(np.median(vals)), "worst": worst, "n": len(vals)}
-    limits = {}
-    for s in seed_list:
-        qp = root / f"sweep_{s}" / "quality.json"
-        if qp.exists():
-            q = json.loads(qp.read_text())
-            limits = {short: _value(q, check)[1] for check, short, _ in BARS}
-            break
     return {"variants": rows, "summary": summary, "limits": limits,
             "lower_bound": {short: lower for _, short, lower in BARS}}
 
@@ -204,7 +202,7 @@ def _plot(rep: dict, path: Path) -> None:
             v = r["figures"].get(s)
             if v is None or lim in (None, 0):
                 continue
-            v = abs(float(v)) if "scale" in s else float(v)
+            v = abs(float(v)) if s in SIGNED else float(v)
             rel = (lim / max(v, 1e-9)) if lower else v / lim
             rel = min(rel, 2.0) if lower else rel
             x = x0 + 15 + (j * 80) // max(len(rep["variants"]), 1)

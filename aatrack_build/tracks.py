@@ -81,8 +81,8 @@ class Config:
     cast from one box errs by about a tenth of a metre at 15 px/m ..."""
     moving_baseline_s: float = 1.0
     """... and displacements over this long: frame-to-frame, that error alone reads as 1 m/s at 5 fps (parked cars
-    of a forward flight at 27 m over a parking lot passed as moving), over 2 s it is a few cm/s. Short tracks use
-    their whole length."""
+    of a forward flight at 27 m over a parking lot passed as moving), over 1 s of the smoothed path a parked car
+    read 0.04-0.06 m/s (median). Short tracks use their whole length."""
     depth_margin_m: float = 1.0
     """Depth evidence: a pixel of the object is hidden when the depth map's structure is this much nearer."""
     depth_min_fraction: float = 0.1

@@ -18,6 +18,9 @@ from aatrack_core import schema
 
 @dataclass(frozen=True)
 class Margin:
+    """How far a detection box is grown before it masks: one margin for the SfM masks, the cloud's vehicle test
+    and the depth stage's stereo, so the three agree on what a vehicle covers."""
+
     frac: float = 0.1
     """Each box grows by this fraction of its width / height on every side: box edges of hand-drawn and detected
     boxes are off by a few percent of the object's size (the generator's jitter is 3 % per edge, one sigma)."""
@@ -72,3 +75,10 @@ def inside(boxes: list[np.ndarray], frame: np.ndarray, xy: np.ndarray) -> np.nda
                & (p[:, None, 1] >= B[None, :, 1]) & (p[:, None, 1] < B[None, :, 3])).any(1)
         out[order[a:b]] = hit
     return out
+
+
+def share_inside(row: np.ndarray, hit: np.ndarray, n_points: int) -> np.ndarray:
+    """Per point, the share of its observations (``row``: the point of each one) that lie inside a box."""
+    n_obs = np.bincount(row, minlength=n_points)
+    n_hit = np.bincount(row, weights=hit, minlength=n_points)
+    return n_hit / np.maximum(n_obs, 1)

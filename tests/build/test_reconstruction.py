@@ -118,4 +118,8 @@ def test_a_point_seen_in_boxes_in_most_of_its_observations_is_a_vehicle():
     boxes = [np.array([[10.0, 10.0, 20.0, 20.0]]), np.zeros((0, 4)), np.array([[0.0, 0.0, 5.0, 5.0]])]
     frame = np.array([0, 0, 1, 2, 2])
     xy = np.array([[15.0, 15.0], [25.0, 15.0], [15.0, 15.0], [4.9, 4.9], [5.0, 1.0]])
-    assert vehicle_mask.inside(boxes, frame, xy).tolist() == [True, False, False, True, False]
+    hit = vehicle_mask.inside(boxes, frame, xy)
+    assert hit.tolist() == [True, False, False, True, False]
+    # points 0..2 observed by those rows: point 0 inside in one of two, point 1 in one of three, point 2 unseen
+    share = vehicle_mask.share_inside(np.array([0, 1, 0, 1, 1]), hit, 3)
+    assert share.tolist() == [0.5, 1 / 3, 0.0]
