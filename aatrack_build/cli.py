@@ -186,17 +186,23 @@ def check(seqs: SeqArg,
         raise StageError(f"checks failed for {', '.join(failed)}")
 
 
-@app.command(epilog="Example: aatrack track all   |   aatrack track seq1 --object 3 --variant 3d --video out.mp4")
+@app.command(epilog="Example: aatrack track all   |   aatrack track sweep --runs 2   |   "
+                     "aatrack track seq1 --object 3 --variant 3d --video out.mp4")
 def track(
-    seq: Annotated[str, typer.Argument(help="A built sequence, or 'all' for every built non-template sequence.")],
+    seqs: Annotated[list[str], typer.Argument(help="Built sequences (names or manifest paths); 'all' for every built "
+                                                   "sequence of data_manifests/, 'sweep' for every built variant of "
+                                                   "the last sweep.")],
     object_id: Annotated[Optional[int], typer.Option("--object", help="Track one object (track_id).")] = None,
     variant: Annotated[Optional[str], typer.Option(help="original, 2d or 3d (default: all three).")] = None,
     appearance: Annotated[Optional[str], typer.Option(help="Appearance model (default: all).")] = None,
     runs: Annotated[int, typer.Option(help="Runs per tracker and object.")] = 5,
     video: Annotated[Optional[Path], typer.Option(help="With --object: write an overlay video (boxes, particles).")] = None,
+    out_dir: Annotated[Optional[Path], typer.Option("--out", help="Results folder (default: <root>/results, "
+                                                                     "<root>/sweep/results for 'sweep').")] = None,
     root: RootOpt = None,
 ):
-    """Run tracker variants on built sequences and write the results table (Markdown, CSV, JSON, plot)."""
+    """Run tracker variants on built sequences and write the results table (Markdown, CSV, JSON, plots): one row
+    per sequence and, with several, the pooled objects."""
     from aatrack_track.appearance import APPEARANCE
     from aatrack_track.filters import VARIANTS
     from aatrack_track.run import RunConfig, run_all
@@ -209,25 +215,42 @@ def track(
     for v in variants:
         if v not in VARIANTS:
             raise ConfigError(f"unknown variant '{v}' (choose from {', '.join(VARIANTS)})")
+    for a in apps:
+        if a not in APPEARANCE:
+            raise ConfigError(f"unknown appearance model '{a}' (choose from {', '.join(APPEARANCE)})")
+    if seqs == ["all"]:
+        names = [m.name for m in mf.all_manifests() if (r / m.name / "tracks.parquet").exists()]
+    elif seqs == ["sweep"]:
+        names = [str(p) for p in sorted((r / "sweep" / "manifests").glob("*.toml"))
+                 if (r / p.stem / "tracks.parquet").exists()]
+        out_dir = out_dir or r / "sweep" / "results"
+    else:
+        names = seqs
+    if not names:
+        what = "sweep variant" if seqs == ["sweep"] else "sequence"
+        raise ConfigError(f"no built {what} under {r}: run `aatrack {'sweep 8' if seqs == ['sweep'] else 'build seq0 seq1'}` first")
     if object_id is not None:
         from aatrack_track.run import _sequence, track_object
         from aatrack_track.evaluate import f_max
         from aatrack_track.video import write_video
 
+        if len(names) != 1:
+            raise ConfigError("--object needs exactly one sequence")
+        seq = _sequence(names[0], str(r))
+        if object_id not in seq.objects():
+            raise ConfigError(f"{seq.layout.tracks}: no track_id {object_id} (have {len(seq.objects())} tracks)")
         for v in variants:
-            res = track_object(_sequence(seq, str(r)), object_id, v, apps[0], 0, keep_debug=video is not None)
-            out.print(f"{seq} object {object_id} {v} {apps[0]}: f_max = {f_max(res['gt'], res['present'], res['pred'], res['conf']):.3f}")
+            res = track_object(seq, object_id, v, apps[0], 0, keep_debug=video is not None)
+            out.print(f"{seq.manifest.name} object {object_id} {v} {apps[0]}: f_max = {f_max(res['gt'], res['present'], res['pred'], res['conf']):.3f}")
             if video is not None:
                 path = video if len(variants) == 1 else video.with_name(f"{video.stem}_{v}{video.suffix}")
-                write_video(_sequence(seq, str(r)), res, path)
+                write_video(seq, res, path)
                 out.print(f"wrote {path}")
         return
-    names = [m.name for m in mf.all_manifests() if (r / m.name / "tracks.parquet").exists()] if seq == "all" else [seq]
-    if not names:
-        raise ConfigError(f"no built sequence under {r}: run `aatrack build seq0 seq1` first")
-    table = run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps), out_dir=r / "results")
-    out.print((r / "results" / "results.md").read_text())
-    out.print(f"wrote {r / 'results'}/results.md, results.csv, results.json, f_curves.png, f_final.png")
+    out_dir = out_dir or r / "results"
+    run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps), out_dir=out_dir)
+    out.print((out_dir / "results.md").read_text())
+    out.print(f"wrote {out_dir}/results.md, results.csv, results.json, f_curves.png, f_final.png")
 
 
 @app.command(epilog="Example: aatrack viz seq0   |   aatrack viz tiny --no-video")

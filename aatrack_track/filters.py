@@ -5,7 +5,9 @@ Particle operations are vectorised over particles. Every parameter lives in a ty
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 
@@ -286,8 +288,85 @@ class PF2D:
                                                                   "occluded": False}
 
 
+class Vis(Enum):
+    """The 3d filter's one label per frame: how much of the target the frame shows."""
+
+    VISIBLE = "visible"
+    """Measured and learnt."""
+    PARTLY_HIDDEN = "partly hidden"
+    """Measured, not learnt: part of the box lies behind structure (the model would learn the occluder)."""
+    HIDDEN = "hidden"
+    """Not measured: the particles coast on the prediction."""
+    REACQUIRED = "reacquired"
+    """Hidden by the rules at the prediction, found again by a search window over the particle cloud."""
+
+
+@dataclass
+class Evidence:
+    """One frame's measurements at the prediction; no decisions in it."""
+
+    sm: ScoreMap
+    """The appearance model's score map around the prediction."""
+    pred: np.ndarray
+    """The prediction on the ground (2,)."""
+    puv: np.ndarray
+    """Its pixel (1, 2) and depth (1,)."""
+    pz: np.ndarray
+    size: np.ndarray
+    """The target's size in pixels at the prediction's depth."""
+    uv: np.ndarray
+    """The particles' pixels (n, 2)."""
+    occluded_particles: np.ndarray
+    """Per particle: the depth map is occlusion_margin_m nearer than the particle."""
+    clusters: list
+    """The particles' clusters in the image."""
+    hidden_particles: float
+    """Weighted share of occluded particles in the cluster nearest the last estimate."""
+    hidden_box: float
+    """Share of the box at the prediction behind structure."""
+    flat: bool
+    """The score map shows no clear target (low or widely spread peak)."""
+    score_at_prediction: float
+    """The score at the prediction's pixel."""
+
+    @property
+    def sz(self) -> float:
+        return float(np.sqrt(self.size.prod()))
+
+
+def classify_visibility(ev: Evidence, was_hidden: bool, p: PF3DParams, typical: float) -> tuple[Vis, list[str]]:
+    """Every enter / leave rule of the hidden state, with the reasons that decided it (the search windows that
+    turn HIDDEN into REACQUIRED run after this, in the filter). ``typical`` is the appearance model's typical
+    peak, the unit of the score thresholds."""
+    behind = ev.hidden_particles >= p.occluded_fraction
+    box_behind = ev.hidden_box >= p.box_occluded_fraction
+    if was_hidden:
+        seen = max(ev.score_at_prediction, ev.sm.confidence)
+        faint = seen < p.reappear_score * typical
+        reasons = [r for r, on in ((f"particles behind structure ({ev.hidden_particles:.2f})", behind),
+                                   (f"box behind structure ({ev.hidden_box:.2f})", box_behind),
+                                   (f"score at the prediction {seen / typical:.2f} of typical", faint)) if on]
+        if reasons:
+            return Vis.HIDDEN, reasons
+        reasons = ["clear of structure and scored again"]
+    else:
+        reasons = [r for r, on in ((f"particles behind structure ({ev.hidden_particles:.2f})", behind),
+                                   (f"box behind structure ({ev.hidden_box:.2f})", box_behind),
+                                   ("flat score map", ev.flat)) if on]
+        if reasons:
+            return Vis.HIDDEN, reasons
+        reasons = ["clear of structure, a peaked score map"]
+    if ev.hidden_box >= p.freeze_fraction:
+        return Vis.PARTLY_HIDDEN, reasons + [f"box {ev.hidden_box:.2f} behind structure: not learnt"]
+    return Vis.VISIBLE, reasons
+
+
 class PF3D:
-    """Particle filter on the ground plane with depth-based occlusion handling (SPEC §5)."""
+    """Particle filter on the ground plane with depth-based occlusion handling (SPEC §5).
+
+    Each frame: predict -> measure (``Evidence``) -> classify (``classify_visibility``) -> search windows if still
+    hidden -> coast (HIDDEN) or correct (weight, resample, cluster) -> learn iff VISIBLE or REACQUIRED -> report.
+    """
 
     def __init__(self, model, seq, rng, params: PF3DParams = PF3DParams()):
         self.m, self.seq, self.rng, self.p = model, seq, rng, params
@@ -298,7 +377,7 @@ class PF3D:
         self.hz = self.dims[2] / 2
         self.f0, self.box0 = f, np.asarray(box, float)
         self.yaw, self.box_ratio = None, None
-        self.hist: list[tuple[int, np.ndarray]] = []  # (frame, estimate) of the clear frames
+        self.hist: list[tuple[int, np.ndarray]] = []  # (frame, estimate) of the measured frames
         c = np.array([box[0] + box[2] / 2, box[1] + box[3] / 2])
         self.s_prev = self.seq.to_ground(f, c, self.hz)[0]  # s_{-1}
         self.size = np.array(box[2:], float)
@@ -306,7 +385,7 @@ class PF3D:
         self.size_z = self.size * z[0]  # size x depth is constant for a rigid object
         self.m.init(self.seq.image(f), box, mask=self._mask(f, z[0]))
         self.X = None
-        self.occluded = False
+        self.hidden = False
         self.v_clear = None  # velocity over the clear frames, carried into occlusions
         self.speed_occ = 0.0  # speed when the object went behind structure
         self.est = self.s_prev
@@ -322,87 +401,117 @@ class PF3D:
         return G
 
     def step(self, f):
-        p, rng = self.p, self.rng
         img = self.seq.image(f)
-        n = p.particles
-        if self.X is None:  # second frame: spread over the projected search area, weight, resample -> s_0
-            uv0, z0 = self.seq.project(f, self.s_prev, self.hz)
-            sm = self.m.score(img, uv0[0], self.size, mask=self._mask(f, z0[0]))
-            half = sm.scores.shape[0] / 2 * sm.cell_px
-            G = self._search_ground(f, uv0[0], half, n)
-            uv, _ = self.seq.project(f, G, self.hz)
-            sz0 = float(np.sqrt(self.size.prod()))
-            w = likelihood(sm, uv, sz0, p)
-            w /= w.sum()
-            j = stratified_resample(w, rng)
-            s0 = G[j].mean(0)
-            self.X = np.column_stack([G[j], np.tile(s0 - self.s_prev, (n, 1))])
-            if p.init_vel_spread_m:
-                self.X[:, 2:] += rng.normal(0, p.init_vel_spread_m, (n, 2))
-            self.w = np.full(n, 1.0 / n)
-            self.est = s0
-            return self._output(f, sm, s0, False)
-        # predict: constant velocity, noise on the two ground axes, nothing along the normal
+        if self.X is None:
+            return self._bootstrap(f, img)
+        ev = self._measure(f, img, self._predict(f))
+        vis, reasons = classify_visibility(ev, self.hidden, self.p, typical_peak(self.m))
+        if vis is Vis.HIDDEN and self.hidden and self.p.redetect_windows:
+            hit = self._redetect(f, img, ev.uv, ~ev.occluded_particles, ev.sz, ev.puv[0])
+            if hit is not None:
+                ev = self._at_window(f, ev, *hit)
+                vis, reasons = Vis.REACQUIRED, reasons + ["found by a search window away from the prediction"]
+        was, self.hidden = self.hidden, vis is Vis.HIDDEN
+        if vis is Vis.HIDDEN:
+            if not was:
+                self._go_behind()
+            return self._coast(f, ev, reasons)
+        return self._correct(f, ev, vis, reasons)
+
+    def _bootstrap(self, f, img):
+        """Second frame: particles spread over the projected search area, weighted and resampled -> s_0, and the
+        velocity from the first box to it."""
+        p, rng, n = self.p, self.rng, self.p.particles
+        uv0, z0 = self.seq.project(f, self.s_prev, self.hz)
+        sm = self.m.score(img, uv0[0], self.size, mask=self._mask(f, z0[0]))
+        half = sm.scores.shape[0] / 2 * sm.cell_px
+        G = self._search_ground(f, uv0[0], half, n)
+        uv, _ = self.seq.project(f, G, self.hz)
+        w = likelihood(sm, uv, float(np.sqrt(self.size.prod())), p)
+        w /= w.sum()
+        j = stratified_resample(w, rng)
+        s0 = G[j].mean(0)
+        self.X = np.column_stack([G[j], np.tile(s0 - self.s_prev, (n, 1))])
+        if p.init_vel_spread_m:
+            self.X[:, 2:] += rng.normal(0, p.init_vel_spread_m, (n, 2))
+        self.w = np.full(n, 1.0 / n)
+        self.est = s0
+        return self._output(f, sm, s0, Vis.VISIBLE, ["first estimate"])
+
+    def _predict(self, f) -> np.ndarray:
+        """Constant velocity with noise on the two ground axes (nothing along the normal); the weighted mean."""
+        p, rng, n = self.p, self.rng, self.p.particles
         before = self.X.copy()
         self.X[:, :2] += self.X[:, 2:] + rng.normal(0, p.pos_noise_m, (n, 2))
         self.X[:, 2:] += rng.normal(0, p.vel_noise_m, (n, 2))
-        if self.occluded and p.occluded_speed_factor > 0:
-            # unmeasured, the velocity noise piles up; an occluded car keeps about its speed, not its heading
+        if self.hidden and p.occluded_speed_factor > 0:
+            # unmeasured, the velocity noise piles up; a hidden car keeps about its speed, not its heading
             vmax = max(p.occluded_speed_factor * self.speed_occ, p.heading_min_speed_m)
             sp = np.linalg.norm(self.X[:, 2:], axis=1, keepdims=True)
             self.X[:, 2:] *= np.minimum(1.0, vmax / np.maximum(sp, 1e-9))
         pred = np.average(self.X[:, :2], axis=0, weights=self.w)
-        puv, pz = self.seq.project(f, pred, self.hz)
-        W, H = self.seq.size
-        if not (pz[0] > 1.0 and -0.5 * W < puv[0, 0] < 1.5 * W and -0.5 * H < puv[0, 1] < 1.5 * H):
+        if not self._in_view(f, pred):
             # a prediction carried far out of view (a long occlusion): hold the particles where they were
             self.X = before
             self.X[:, 2:] = 0.0
             pred = np.average(self.X[:, :2], axis=0, weights=self.w)
-            puv, pz = self.seq.project(f, pred, self.hz)
+        return pred
+
+    def _in_view(self, f, xy) -> bool:
+        """In front of the camera and within half a frame of the image."""
+        uv, z = self.seq.project(f, xy, self.hz)
+        W, H = self.seq.size
+        return bool(z[0] > 1.0 and -0.5 * W < uv[0, 0] < 1.5 * W and -0.5 * H < uv[0, 1] < 1.5 * H)
+
+    def _measure(self, f, img, pred) -> Evidence:
+        """Score map at the prediction; depth test of the particles (in the cluster nearest the last estimate) and
+        of the predicted box."""
+        p = self.p
+        puv, pz = self.seq.project(f, pred, self.hz)
         uv, z = self.seq.project(f, self.X[:, :2], self.hz)
         size = self.size_z / max(pz[0], 1e-3)
         sm = self.m.score(img, puv[0], size, mask=self._mask(f, pz[0]))
-        # depth-based occlusion test on the cluster nearest the previous estimate
         d = self.seq.depth.at(f, uv)
         occ_p = np.isfinite(d) & (d < z - p.occlusion_margin_m)
-        sz = float(np.sqrt(size.prod()))
-        cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
+        cl = clusters(uv, self.w, p.cluster_radius_frac * float(np.sqrt(size.prod())))
         euv, _ = self.seq.project(f, self.est, self.hz)
         near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c]) - euv[0]))
-        occ_frac = float(np.average(occ_p[near], weights=self.w[near]))
-        is_flat = flat(sm, p.flat_peak * typical_peak(self.m), p.flat_spread)
-        box_occ = self._box_hidden(f, puv[0], pz[0], size)
-        was = self.occluded
-        if self.occluded:
-            near_score = float(sm.at(puv)[0])
-            visible_again = occ_frac < p.occluded_fraction and box_occ < p.box_occluded_fraction and \
-                max(near_score, sm.confidence) >= p.reappear_score * typical_peak(self.m)
-            self.occluded = not visible_again
-        else:
-            self.occluded = occ_frac >= p.occluded_fraction or box_occ >= p.box_occluded_fraction or is_flat
-        if self.occluded and was and p.redetect_windows:
-            hit = self._redetect(f, img, uv, ~occ_p, sz, puv[0])
-            if hit is not None:  # seen again away from the prediction: measure there
-                sm, puv, pz, size = hit
-                sz = float(np.sqrt(size.prod()))
-                pred = self.seq.to_ground(f, puv[0], self.hz)[0]
-                self.occluded = False
-        if self.occluded:  # use the prediction
-            if not was:  # going behind: carry the clear-frames velocity, and bound the speed by it
-                if self.v_clear is not None:
-                    self.X[:, 2:] = self.v_clear + rng.normal(0, p.vel_noise_m, (n, 2))
-                self.speed_occ = float(np.linalg.norm(np.average(self.X[:, 2:], axis=0, weights=self.w)))
-            self.est = pred
-            return self._output(f, sm, pred, True, particles=uv, clusters=cluster_summary(uv, self.w, cl))
+        return Evidence(sm=sm, pred=pred, puv=puv, pz=pz, size=size, uv=uv, occluded_particles=occ_p, clusters=cl,
+                        hidden_particles=float(np.average(occ_p[near], weights=self.w[near])),
+                        hidden_box=self._box_hidden(f, puv[0], pz[0], size),
+                        flat=flat(sm, p.flat_peak * typical_peak(self.m), p.flat_spread),
+                        score_at_prediction=float(sm.at(puv)[0]))
+
+    def _at_window(self, f, ev: Evidence, sm, puv, pz, size) -> Evidence:
+        """The evidence moved to a search window's find: measured there, its ground point the new prediction."""
+        return dataclasses.replace(ev, sm=sm, puv=puv, pz=pz, size=size, pred=self.seq.to_ground(f, puv[0], self.hz)[0],
+                                   hidden_box=self._box_hidden(f, puv[0], pz[0], size))
+
+    def _go_behind(self):
+        """Entering HIDDEN: carry the clear frames' velocity, and bound the speed by it while hidden."""
+        p, n = self.p, self.p.particles
+        if self.v_clear is not None:
+            self.X[:, 2:] = self.v_clear + self.rng.normal(0, p.vel_noise_m, (n, 2))
+        self.speed_occ = float(np.linalg.norm(np.average(self.X[:, 2:], axis=0, weights=self.w)))
+
+    def _coast(self, f, ev: Evidence, reasons):
+        """HIDDEN: no measurement; the estimate is the prediction."""
+        self.est = ev.pred
+        return self._output(f, ev.sm, ev.pred, Vis.HIDDEN, reasons, particles=ev.uv,
+                            clusters=cluster_summary(ev.uv, self.w, ev.clusters))
+
+    def _correct(self, f, ev: Evidence, vis: Vis, reasons):
+        """Measured: redistribute a share of the particles over the search area, weight by the score map,
+        resample when degenerate, take the cluster nearest the prediction."""
+        p, rng, n = self.p, self.rng, self.p.particles
+        sm, sz = ev.sm, ev.sz
         k = int(p.redistribute * n)
         idx = rng.choice(n, k, replace=False)
         half = sm.scores.shape[0] / 2 * sm.cell_px
-        self.X[idx, :2] = self._search_ground(f, puv[0], half, k)
+        self.X[idx, :2] = self._search_ground(f, ev.puv[0], half, k)
         self.X[idx, 2:] = np.average(self.X[:, 2:], axis=0, weights=self.w)
-        uv, z = self.seq.project(f, self.X[:, :2], self.hz)
-        like = likelihood(sm, uv, sz, p)
-        self.w = self.w * like
+        uv, _ = self.seq.project(f, self.X[:, :2], self.hz)
+        self.w = self.w * likelihood(sm, uv, sz, p)
         self.w /= self.w.sum()
         if 1.0 / np.sum(self.w ** 2) < p.neff_frac * n:
             j = stratified_resample(self.w, rng)
@@ -410,13 +519,12 @@ class PF3D:
             self.w = np.full(n, 1.0 / n)
             uv = uv[j]
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
-        best = closest_cluster(self.X[:, :2], self.w, cl, pred)
+        best = closest_cluster(self.X[:, :2], self.w, cl, ev.pred)
         self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
-        v = np.average(self.X[best, 2:], axis=0, weights=self.w[best])
-        if box_occ < p.freeze_fraction:
+        if vis is not Vis.PARTLY_HIDDEN:
+            v = np.average(self.X[best, 2:], axis=0, weights=self.w[best])
             self.v_clear = v if self.v_clear is None else p.velocity_memory * self.v_clear + (1 - p.velocity_memory) * v
-        return self._output(f, sm, self.est, False, particles=uv, clusters=cluster_summary(uv, self.w, cl),
-                            learn=box_occ < p.freeze_fraction)
+        return self._output(f, sm, self.est, vis, reasons, particles=uv, clusters=cluster_summary(uv, self.w, cl))
 
     def _redetect(self, f, img, uv, visible, sz, pred_uv):
         """Search windows centred on particles drawn (by weight, spaced apart) from those in view and clear of
@@ -468,19 +576,21 @@ class PF3D:
         d = self.seq.depth.at(f, np.column_stack([U.ravel(), V.ravel()]))
         return float((np.isfinite(d) & (d < z - self.p.occlusion_margin_m)).mean())
 
-    def _output(self, f, sm: ScoreMap, xy, occluded, particles=None, clusters=None, learn=True):
+    def _output(self, f, sm: ScoreMap, xy, vis: Vis, reasons, particles=None, clusters=None):
+        """The report: box, confidence and the frame's info. A measured frame refines the size from the model's
+        scale; the model learns iff VISIBLE or REACQUIRED; otherwise half the confidence is reported."""
         uv, z = self.seq.project(f, xy, self.hz)
         size = self.size_z / max(z[0], 1e-3)
-        # the appearance model's own scale estimate refines the size slowly
-        if not occluded:
+        measured = vis is not Vis.HIDDEN
+        if measured:  # the appearance model's own scale estimate refines the size slowly
             self.size_z = 0.9 * self.size_z + 0.1 * sm.box[2:] * z[0]
         conf = sm.local_max(uv[0], self.p.confidence_radius_frac * float(np.sqrt(size.prod())))
-        if not occluded and learn:
+        if vis in (Vis.VISIBLE, Vis.REACQUIRED):
             self.m.update(self.seq.image(f), uv[0], size, conf, mask=self._mask(f, z[0]))
-        else:  # hidden or partly hidden: nothing learnt, and half the confidence reported
+        else:
             conf *= 0.5
         box_size = self._cuboid_size(f, xy) if self.p.box_from_cuboid else None
-        if not occluded:
+        if measured:
             keep = max(self.p.heading_frames, 1)
             self.hist = [(g, q) for g, q in self.hist if f - g < keep] + [(f, np.array(xy, float))]
         if box_size is None:
@@ -488,7 +598,8 @@ class PF3D:
         elif self.p.box_model_share:
             box_size = self.p.box_model_share * size + (1 - self.p.box_model_share) * box_size
         return np.r_[uv[0] - box_size / 2, box_size], conf, {"score": sm, "particles": particles,
-                                                             "clusters": clusters or [], "occluded": occluded}
+                                                             "clusters": clusters or [], "occluded": not measured,
+                                                             "state": vis.value, "reasons": reasons}
 
     def _cuboid_box(self, f, xy, yaw):
         uv, z = project(self.seq.K[f], self.seq.R[f], self.seq.t[f], cuboid_corners(xy, yaw, self.dims))

@@ -85,10 +85,30 @@ def _job(args):
             r["gt"], r["present"], r["pred"], r["conf"])
 
 
+def _summary(rows: list, runs: int) -> dict:
+    """f_final (mean, std over objects and runs), VOT long-term F and the mean F(τ) of result rows."""
+    fm = [r[5] for r in rows]
+    objs = [(r[6], r[7], r[8], r[9]) for r in rows]
+    vot = vot_lt(objs) if objs else {}
+    grid = np.linspace(0, 1.2, 61)
+    fcurve = np.mean([curves(*o, grid)[2] for o in objs], axis=0).tolist() if objs else []
+    return {"f_final": float(np.mean(fm)) if fm else float("nan"), "std": float(np.std(fm)) if fm else float("nan"),
+            "objects": len({(r[0], r[1]) for r in rows}), "runs": runs, "vot_lt_F": vot.get("F", float("nan")),
+            "F_tau": {"tau": grid.tolist(), "F": fcurve}}
+
+
+POOLED = "pooled"
+
+
 def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir: Path | None = None) -> dict:
+    """Every variant and appearance model on every object of the sequences ``names`` (manifest names or paths).
+    The table names each sequence by its manifest's name; with more than one sequence a ``pooled`` entry holds
+    every object of them all."""
     jobs = []
+    label = {}
     for name in names:
         seq = _sequence(name, str(root))
+        label[name] = seq.manifest.name
         for tid in seq.objects():
             o = seq.object(tid)
             if len(o["frames"]) < cfg.min_frames:
@@ -97,6 +117,8 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
                 for a in cfg.appearance:
                     for r in range(cfg.runs):
                         jobs.append((name, str(root), tid, v, a, cfg.seed + 1000 * r + tid))
+    if len(set(label.values())) < len(label):
+        raise ValueError(f"two of the sequences share a manifest name: {', '.join(names)}")
     workers = cfg.workers or min(os.cpu_count() or 1, 2)
     results = []
     if workers > 1:
@@ -106,22 +128,14 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
     else:
         for j in progress(jobs, "tracking"):
             results.append(_job(j))
-    summary = {}
-    for name in names:
-        for v in cfg.variants:
-            for a in cfg.appearance:
-                fm = [r[5] for r in results if r[0] == name and r[2] == v and r[3] == a]
-                objs = [(r[6], r[7], r[8], r[9]) for r in results if r[0] == name and r[2] == v and r[3] == a]
-                vot = vot_lt(objs) if objs else {}
-                grid = np.linspace(0, 1.2, 61)
-                fcurve = np.mean([curves(*o, grid)[2] for o in objs], axis=0).tolist() if objs else []
-                summary.setdefault(name, {}).setdefault(v, {})[a] = {
-                    "f_final": float(np.mean(fm)) if fm else float("nan"), "std": float(np.std(fm)) if fm else float("nan"),
-                    "objects": len({r[1] for r in results if r[0] == name}), "runs": cfg.runs,
-                    "vot_lt_F": vot.get("F", float("nan")),
-                    "F_tau": {"tau": grid.tolist(), "F": fcurve},
-                }
-    table = {"config": asdict(cfg), "sequences": names, "results": summary,
+    results = [(label[r[0]],) + tuple(r[1:]) for r in results]
+    seqs = [label[n] for n in names]
+    groups = {n: [r for r in results if r[0] == n] for n in seqs}
+    if len(seqs) > 1:
+        groups[POOLED] = results
+    summary = {g: {v: {a: _summary([r for r in rows if r[2] == v and r[3] == a], cfg.runs) for a in cfg.appearance}
+                   for v in cfg.variants} for g, rows in groups.items()}
+    table = {"config": asdict(cfg), "sequences": seqs, "results": summary,
              "per_object": [{"sequence": r[0], "object": int(r[1]), "variant": r[2], "appearance": r[3],
                              "seed": int(r[4]), "f_max": r[5]} for r in results]}
     if out_dir is not None:
@@ -135,20 +149,32 @@ def write_tables(table: dict, out: Path) -> None:
     names = table["sequences"]
     res = table["results"]
     apps = table["config"]["appearance"]
-    lines = ["| variant | " + " | ".join(f"{a} {n}" for a in apps for n in names) + " |",
-             "|---|" + "---|" * (len(apps) * len(names))]
-    for v in table["config"]["variants"]:
-        cells = [f"{res[n][v][a]['f_final']:.3f} ({res[n][v][a]['std']:.3f})" for a in apps for n in names]
-        lines.append(f"| {v} | " + " | ".join(cells) + " |")
-    lines += ["", "f_final (std over objects and runs), paper protocol (SPEC §6). Paper's Table 1 (ATOM / DiMP, seq 0 / seq 1):", ""]
+    variants = table["config"]["variants"]
+    groups = names + ([POOLED] if POOLED in res else [])
+    # one row per sequence (and the pooled objects), one column per appearance model and variant
+    lines = ["| sequence | objects | " + " | ".join(f"{a} {v}" for a in apps for v in variants) + " |",
+             "|---|---|" + "---|" * (len(apps) * len(variants))]
+    for n in groups:
+        cells = [f"{res[n][v][a]['f_final']:.3f} ({res[n][v][a]['std']:.3f})" for a in apps for v in variants]
+        name = f"**{n}**" if n == POOLED else n
+        lines.append(f"| {name} | {res[n][variants[0]][apps[0]]['objects']} | " + " | ".join(cells) + " |")
+    lines += ["", "f_final (std over objects and runs), paper protocol (SPEC §6)."]
+    if "3d" in variants and "original" in variants:
+        for a in apps:
+            d = [res[n]["3d"][a]["f_final"] - res[n]["original"][a]["f_final"] for n in names]
+            lines.append(f"- {a}: 3d above original on {sum(x > 0 for x in d)} of {len(names)} sequences"
+                         + (f" (3d − original: median {np.median(d):+.3f}, worst {min(d):+.3f})" if d else "")
+                         + (f", pooled {res[POOLED]['3d'][a]['f_final'] - res[POOLED]['original'][a]['f_final']:+.3f}"
+                            if POOLED in res else ""))
+    lines += ["", "Paper's Table 1 (ATOM / DiMP, seq 0 / seq 1):", ""]
     for v, d in PAPER.items():
         lines.append(f"- {v}: ATOM {d['ATOM'][0][0]} / {d['ATOM'][1][0]}, DiMP {d['DiMP'][0][0]} / {d['DiMP'][1][0]}")
     atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
     with open(out / "results.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["sequence", "variant", "appearance", "f_final", "std", "objects", "runs", "vot_lt_F"])
-        for n in names:
-            for v in table["config"]["variants"]:
+        for n in groups:
+            for v in variants:
                 for a in apps:
                     r = res[n][v][a]
                     w.writerow([n, v, a, f"{r['f_final']:.4f}", f"{r['std']:.4f}", r["objects"], r["runs"], f"{r['vot_lt_F']:.4f}"])
@@ -161,6 +187,8 @@ def _plot_curves(table: dict, path: Path) -> None:
     import cv2
 
     res, names, apps = table["results"], table["sequences"], table["config"]["appearance"]
+    if len(names) > 3 and POOLED in res:  # many sequences: the pooled curves only
+        names = [POOLED]
     cols = {"original": (90, 90, 200), "2d": (80, 170, 80), "3d": (200, 120, 40)}
     pw, ph = 360, 260
     panels = []
@@ -189,6 +217,7 @@ def _plot(table: dict, path: Path) -> None:
     import cv2
 
     res, names, apps = table["results"], table["sequences"], table["config"]["appearance"]
+    names = names + ([POOLED] if POOLED in res else [])
     variants = table["config"]["variants"]
     W, H = 200 + 180 * len(names) * len(apps), 420
     img = np.full((H, W, 3), 255, np.uint8)

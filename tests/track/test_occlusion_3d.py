@@ -217,3 +217,63 @@ def test_the_box_share_changes_the_reported_box_only():
     np.testing.assert_allclose(centre(model), centre(cuboid), atol=1e-6)
     np.testing.assert_allclose(mixed[:, 2:], 0.25 * model[:, 2:] + 0.75 * cuboid[:, 2:], atol=1e-6)
     assert np.abs(model[:, 2:] - cuboid[:, 2:]).max() > 2  # the two sizes differ, so the blend is seen
+
+
+def _evidence(**kw):
+    from aatrack_track.appearance import ScoreMap
+    from aatrack_track.filters import Evidence
+
+    sm = ScoreMap(np.zeros((5, 5)), np.zeros(2), 1.0, np.array([0.0, 0.0, 2.0, 2.0]), kw.pop("confidence", 1.0))
+    base = dict(sm=sm, pred=np.zeros(2), puv=np.zeros((1, 2)), pz=np.ones(1), size=np.ones(2), uv=np.zeros((1, 2)),
+                occluded_particles=np.zeros(1, bool), clusters=[np.arange(1)], hidden_particles=0.0, hidden_box=0.0,
+                flat=False, score_at_prediction=1.0)
+    base.update(kw)
+    return Evidence(**base)
+
+
+def test_the_visibility_rules_enter_and_leave_hidden():
+    """Each rule alone puts a visible target behind structure; leaving needs every rule clear and a score; part of
+    the box behind structure is measured but not learnt."""
+    from aatrack_track.filters import Vis, classify_visibility
+
+    p = PF3DParams()
+
+    def vis(was_hidden, **kw):
+        return classify_visibility(_evidence(**kw), was_hidden, p, 1.0)[0]
+
+    assert vis(False) is Vis.VISIBLE
+    assert vis(False, hidden_particles=p.occluded_fraction) is Vis.HIDDEN
+    assert vis(False, hidden_box=p.box_occluded_fraction) is Vis.HIDDEN
+    assert vis(False, flat=True) is Vis.HIDDEN
+    assert vis(False, hidden_box=p.freeze_fraction) is Vis.PARTLY_HIDDEN
+    # leaving: a flat map no longer matters, the score does
+    assert vis(True, flat=True) is Vis.VISIBLE
+    faint = 0.9 * p.reappear_score
+    assert vis(True, score_at_prediction=faint, confidence=faint) is Vis.HIDDEN
+    assert vis(True, score_at_prediction=faint, confidence=p.reappear_score) is Vis.VISIBLE
+    assert vis(True, hidden_particles=p.occluded_fraction) is Vis.HIDDEN
+    assert vis(True, hidden_box=p.box_occluded_fraction) is Vis.HIDDEN
+    assert vis(True, hidden_box=p.freeze_fraction) is Vis.PARTLY_HIDDEN
+    state, reasons = classify_visibility(_evidence(hidden_box=0.6, flat=True), False, p, 1.0)
+    assert len(reasons) == 2 and "box behind structure" in reasons[0]
+
+
+def test_the_filter_reports_its_states_through_an_occlusion():
+    """Through the block and out after a turn: visible, partly hidden on the way in, hidden, then found by a
+    search window; the model learns only on visible and reacquired frames."""
+    scene = _Scene(_path(True))
+    tr = PF3D(DCF(DCFParams()), scene, np.random.default_rng(0))
+    c = scene.path[0]
+    tr.init(0, (c[0] - R_TARGET, c[1] - R_TARGET, 2 * R_TARGET, 2 * R_TARGET), 1)
+    learnt, states = [], []
+    update = tr.m.update
+    tr.m.update = lambda *a, **k: (learnt.append(True), update(*a, **k))[1]
+    for f in range(1, len(scene.path)):
+        n = len(learnt)
+        d = tr.step(f)[2]
+        states.append(d["state"])
+        assert d["reasons"]
+        assert (len(learnt) > n) == (d["state"] in ("visible", "reacquired")), (f, d["state"])
+        assert d["occluded"] == (d["state"] == "hidden")
+    assert states[0] == "visible" and {"partly hidden", "hidden", "reacquired"} <= set(states), states
+    assert states[-1] == "visible"
