@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import tomllib
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -197,6 +198,8 @@ def track(
     appearance: Annotated[Optional[str], typer.Option(help="Appearance model (default: all).")] = None,
     runs: Annotated[int, typer.Option(help="Runs per tracker and object.")] = 5,
     video: Annotated[Optional[Path], typer.Option(help="With --object: write an overlay video (boxes, particles).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="A 3d filter parameter as FIELD=VALUE "
+                                                                    "(repeatable), e.g. redetect_windows=0.")] = None,
     out_dir: Annotated[Optional[Path], typer.Option("--out", help="Results folder (default: <root>/results, "
                                                                      "<root>/sweep/results for 'sweep').")] = None,
     root: RootOpt = None,
@@ -218,6 +221,18 @@ def track(
     for a in apps:
         if a not in APPEARANCE:
             raise ConfigError(f"unknown appearance model '{a}' (choose from {', '.join(APPEARANCE)})")
+    params = []
+    for kv in set_ or []:
+        k, sep, v = kv.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {kv}: expected FIELD=VALUE")
+        try:
+            params.append((k.strip(), tomllib.loads(f"v = {v.strip()}")["v"]))
+        except tomllib.TOMLDecodeError:
+            raise ConfigError(f"--set {kv}: the value must be a number, true/false or a quoted string") from None
+    from aatrack_track.run import filter_params
+
+    filter_params(params)
     if seqs == ["all"]:
         names = [m.name for m in mf.all_manifests() if (r / m.name / "tracks.parquet").exists()]
     elif seqs == ["sweep"]:
@@ -240,7 +255,7 @@ def track(
         if object_id not in seq.objects():
             raise ConfigError(f"{seq.layout.tracks}: no track_id {object_id} (have {len(seq.objects())} tracks)")
         for v in variants:
-            res = track_object(seq, object_id, v, apps[0], 0, keep_debug=video is not None)
+            res = track_object(seq, object_id, v, apps[0], 0, keep_debug=video is not None, params=params)
             out.print(f"{seq.manifest.name} object {object_id} {v} {apps[0]}: f_max = {f_max(res['gt'], res['present'], res['pred'], res['conf']):.3f}")
             if video is not None:
                 path = video if len(variants) == 1 else video.with_name(f"{video.stem}_{v}{video.suffix}")
@@ -248,7 +263,7 @@ def track(
                 out.print(f"wrote {path}")
         return
     out_dir = out_dir or r / "results"
-    run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps), out_dir=out_dir)
+    run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps, params=tuple(params)), out_dir=out_dir)
     out.print((out_dir / "results.md").read_text())
     out.print(f"wrote {out_dir}/results.md, results.csv, results.json, f_curves.png, f_final.png")
 

@@ -17,7 +17,7 @@ from aatrack_core.ui import progress
 
 from .appearance import APPEARANCE
 from .evaluate import clip_box, curves, f_max, start_index, vot_lt
-from .filters import VARIANTS
+from .filters import VARIANTS, PF3DParams
 from .sequence import Sequence
 
 PAPER = {  # f_final (std), sequence 0 / sequence 1 (ATOM, DiMP)
@@ -38,6 +38,8 @@ class RunConfig:
     seed: int = 0
     workers: int = 0
     """Processes; 0 = one per core."""
+    params: tuple[tuple[str, object], ...] = ()
+    """Overrides of the 3d filter's parameters (``PF3DParams`` field, value), e.g. to switch one rule off."""
 
 
 _SEQ: dict = {}
@@ -50,11 +52,21 @@ def _sequence(name: str, root: str) -> Sequence:
     return _SEQ[key]
 
 
-def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: int, keep_debug: bool = False) -> dict:
+def filter_params(overrides) -> PF3DParams:
+    """The 3d filter's parameters with ``overrides`` ((field, value) pairs or a dict) applied, checked by name and
+    type."""
+    return mf.build_config(PF3DParams, dict(overrides), "3d filter parameters")
+
+
+def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: int, keep_debug: bool = False,
+                 params=()) -> dict:
     obj = seq.object(tid)
-    cls, params = APPEARANCE[appearance]
+    cls, app_params = APPEARANCE[appearance]
     rng = np.random.default_rng(seed)
-    tr = VARIANTS[variant](cls(params), seq, rng)
+    if variant == "3d":
+        tr = VARIANTS[variant](cls(app_params), seq, rng, filter_params(params))
+    else:
+        tr = VARIANTS[variant](cls(app_params), seq, rng)
     k0 = start_index(obj, seq.size)
     fr, boxes, occluded = obj["frames"][k0:], obj["boxes"][k0:], obj["occluded"][k0:]
     if variant == "3d":
@@ -78,9 +90,9 @@ def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: i
 
 
 def _job(args):
-    name, root, tid, variant, appearance, seed = args
+    name, root, tid, variant, appearance, seed, params = args
     seq = _sequence(name, root)
-    r = track_object(seq, tid, variant, appearance, seed)
+    r = track_object(seq, tid, variant, appearance, seed, params=params)
     return (name, tid, variant, appearance, seed, f_max(r["gt"], r["present"], r["pred"], r["conf"]),
             r["gt"], r["present"], r["pred"], r["conf"])
 
@@ -104,6 +116,7 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
     """Every variant and appearance model on every object of the sequences ``names`` (manifest names or paths).
     The table names each sequence by its manifest's name; with more than one sequence a ``pooled`` entry holds
     every object of them all."""
+    filter_params(cfg.params)  # a bad override fails here, not in a worker
     jobs = []
     label = {}
     for name in names:
@@ -116,7 +129,7 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
             for v in cfg.variants:
                 for a in cfg.appearance:
                     for r in range(cfg.runs):
-                        jobs.append((name, str(root), tid, v, a, cfg.seed + 1000 * r + tid))
+                        jobs.append((name, str(root), tid, v, a, cfg.seed + 1000 * r + tid, cfg.params))
     if len(set(label.values())) < len(label):
         raise ValueError(f"two of the sequences share a manifest name: {', '.join(names)}")
     workers = cfg.workers or min(os.cpu_count() or 1, 2)
