@@ -193,11 +193,13 @@ def track(
     seqs: Annotated[list[str], typer.Argument(help="Built sequences (names or manifest paths); 'all' for every built "
                                                    "sequence of data_manifests/, 'sweep' for every built variant of "
                                                    "the last sweep.")],
-    object_id: Annotated[Optional[int], typer.Option("--object", help="Track one object (track_id).")] = None,
+    object_id: Annotated[Optional[int], typer.Option("--object", help="Track one object: its track_id, or its truth object id when scored against the truth.")] = None,
     variant: Annotated[Optional[str], typer.Option(help="original, 2d or 3d (default: all three).")] = None,
     appearance: Annotated[Optional[str], typer.Option(help="Appearance model (default: all).")] = None,
     runs: Annotated[int, typer.Option(help="Runs per tracker and object.")] = 5,
     video: Annotated[Optional[Path], typer.Option(help="With --object: write an overlay video (boxes, particles).")] = None,
+    ground_truth: Annotated[str, typer.Option(help="Score against 'truth' (the generator's), 'tracks' (the built "
+                                                  "tracks) or 'auto' (the truth where there is one).")] = "auto",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="A 3d filter parameter as FIELD=VALUE "
                                                                     "(repeatable), e.g. redetect_windows=0.")] = None,
     out_dir: Annotated[Optional[Path], typer.Option("--out", help="Results folder (default: <root>/results, "
@@ -251,9 +253,10 @@ def track(
 
         if len(names) != 1:
             raise ConfigError("--object needs exactly one sequence")
-        seq = _sequence(names[0], str(r))
+        seq = _sequence(names[0], str(r), ground_truth)
         if object_id not in seq.objects():
-            raise ConfigError(f"{seq.layout.tracks}: no track_id {object_id} (have {len(seq.objects())} tracks)")
+            what = "truth object" if seq.ground_truth == "truth" else "track_id"
+            raise ConfigError(f"{seq.manifest.name}: no {what} {object_id} (have {', '.join(map(str, seq.objects()))})")
         for v in variants:
             res = track_object(seq, object_id, v, apps[0], 0, keep_debug=video is not None, params=params)
             out.print(f"{seq.manifest.name} object {object_id} {v} {apps[0]}: f_max = {f_max(res['gt'], res['present'], res['pred'], res['conf']):.3f}")
@@ -263,7 +266,8 @@ def track(
                 out.print(f"wrote {path}")
         return
     out_dir = out_dir or r / "results"
-    run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps, params=tuple(params)), out_dir=out_dir)
+    run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps, ground_truth=ground_truth,
+                                params=tuple(params)), out_dir=out_dir)
     out.print((out_dir / "results.md").read_text())
     out.print(f"wrote {out_dir}/results.md, results.csv, results.json, f_curves.png, f_final.png")
 

@@ -190,7 +190,7 @@ def tracker_video(root: Path, m: mf.Manifest, out: Path, track_id: int | None = 
     from aatrack_track.run import _sequence, track_object
     from aatrack_track.video import write_video
 
-    seq = _sequence(str(m.path), str(root))
+    seq = _sequence(str(m.path), str(root), "tracks")  # the built tracks, as the other pictures
     if track_id is None:  # the longest track with an occlusion: the interesting case
         lengths = {t: len(seq.object(t)["frames"]) for t in seq.objects()}
         occl = [t for t in lengths if seq.object(t)["occluded"].any()]

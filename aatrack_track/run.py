@@ -38,6 +38,9 @@ class RunConfig:
     seed: int = 0
     workers: int = 0
     """Processes; 0 = one per core."""
+    ground_truth: str = "auto"
+    """What the trackers are scored against: ``truth`` (the generator's), ``tracks`` (the built tracks) or
+    ``auto`` (the truth where the sequence has one); see ``Sequence``."""
     params: tuple[tuple[str, object], ...] = ()
     """Overrides of the 3d filter's parameters (``PF3DParams`` field, value), e.g. to switch one rule off."""
 
@@ -45,10 +48,10 @@ class RunConfig:
 _SEQ: dict = {}
 
 
-def _sequence(name: str, root: str) -> Sequence:
-    key = (name, root)
+def _sequence(name: str, root: str, ground_truth: str = "auto") -> Sequence:
+    key = (name, root, ground_truth)
     if key not in _SEQ:
-        _SEQ[key] = Sequence(mf.load(name), Path(root))
+        _SEQ[key] = Sequence(mf.load(name), Path(root), ground_truth)
     return _SEQ[key]
 
 
@@ -90,8 +93,8 @@ def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: i
 
 
 def _job(args):
-    name, root, tid, variant, appearance, seed, params = args
-    seq = _sequence(name, root)
+    name, root, gt, tid, variant, appearance, seed, params = args
+    seq = _sequence(name, root, gt)
     r = track_object(seq, tid, variant, appearance, seed, params=params)
     return (name, tid, variant, appearance, seed, f_max(r["gt"], r["present"], r["pred"], r["conf"]),
             r["gt"], r["present"], r["pred"], r["conf"])
@@ -118,10 +121,11 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
     every object of them all."""
     filter_params(cfg.params)  # a bad override fails here, not in a worker
     jobs = []
-    label = {}
+    label, scored = {}, {}
     for name in names:
-        seq = _sequence(name, str(root))
+        seq = _sequence(name, str(root), cfg.ground_truth)
         label[name] = seq.manifest.name
+        scored[seq.manifest.name] = seq.ground_truth
         for tid in seq.objects():
             o = seq.object(tid)
             if len(o["frames"]) < cfg.min_frames:
@@ -129,7 +133,8 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
             for v in cfg.variants:
                 for a in cfg.appearance:
                     for r in range(cfg.runs):
-                        jobs.append((name, str(root), tid, v, a, cfg.seed + 1000 * r + tid, cfg.params))
+                        jobs.append((name, str(root), cfg.ground_truth, tid, v, a, cfg.seed + 1000 * r + tid,
+                                     cfg.params))
     if len(set(label.values())) < len(label):
         raise ValueError(f"two of the sequences share a manifest name: {', '.join(names)}")
     workers = cfg.workers or min(os.cpu_count() or 1, 2)
@@ -148,7 +153,7 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
         groups[POOLED] = results
     summary = {g: {v: {a: _summary([r for r in rows if r[2] == v and r[3] == a], cfg.runs) for a in cfg.appearance}
                    for v in cfg.variants} for g, rows in groups.items()}
-    table = {"config": asdict(cfg), "sequences": seqs, "results": summary,
+    table = {"config": asdict(cfg), "sequences": seqs, "scored_against": scored, "results": summary,
              "per_object": [{"sequence": r[0], "object": int(r[1]), "variant": r[2], "appearance": r[3],
                              "seed": int(r[4]), "f_max": r[5]} for r in results]}
     if out_dir is not None:
@@ -171,7 +176,10 @@ def write_tables(table: dict, out: Path) -> None:
         cells = [f"{res[n][v][a]['f_final']:.3f} ({res[n][v][a]['std']:.3f})" for a in apps for v in variants]
         name = f"**{n}**" if n == POOLED else n
         lines.append(f"| {name} | {res[n][variants[0]][apps[0]]['objects']} | " + " | ".join(cells) + " |")
-    lines += ["", "f_final (std over objects and runs), paper protocol (SPEC §6)."]
+    against = sorted(set(table.get("scored_against", {}).values()))
+    lines += ["", "f_final (std over objects and runs), paper protocol (SPEC §6); scored against "
+              + (" and ".join(f"the {g}" if g == "tracks" else "the generator's truth" for g in against) or "the tracks")
+              + "."]
     if "3d" in variants and "original" in variants:
         for a in apps:
             d = [res[n]["3d"][a]["f_final"] - res[n]["original"][a]["f_final"] for n in names]

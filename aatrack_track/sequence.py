@@ -15,8 +15,18 @@ from aatrack_core.geometry import intrinsics_matrix, pixel_to_plane, project, qv
 from aatrack_core.layout import Layout
 
 
+GROUND_TRUTHS = ("auto", "truth", "tracks")
+
+
 class Sequence:
-    def __init__(self, manifest: mf.Manifest, root: Path):
+    """``ground_truth`` says what the trackers are scored against (G_t): ``tracks`` the built tracks (the
+    dataset's annotation: its boxes and occlusion flags), ``truth`` the generator's truth (every moving vehicle's
+    box in the image; absent where less than 90 % of it is visible, the truth's occlusion rule), ``auto`` the
+    truth where the sequence has one (generated sequences), else the tracks."""
+
+    def __init__(self, manifest: mf.Manifest, root: Path, ground_truth: str = "auto"):
+        if ground_truth not in GROUND_TRUTHS:
+            raise AatrackError(f"ground truth '{ground_truth}': choose from {', '.join(GROUND_TRUTHS)}")
         self.manifest = manifest
         self.layout = Layout(Path(root), manifest.name)
         lay = self.layout
@@ -25,6 +35,12 @@ class Sequence:
                 raise AatrackError(f"{p} is missing: build the sequence first (aatrack build {manifest.name})")
         self.frames = schema.read_parquet(lay.frames, "frames").to_pydict()
         self.tracks = schema.read_parquet(lay.tracks, "tracks").to_pydict()
+        truth = lay.truth / "object_frames.parquet"
+        if ground_truth == "truth" and not truth.exists():
+            raise AatrackError(f"{truth} is missing: only generated sequences have a truth (use the tracks)")
+        self.ground_truth = "truth" if ground_truth != "tracks" and truth.exists() else "tracks"
+        if self.ground_truth == "truth":
+            self._gt = self._truth_objects(lay)
         poses = schema.read_parquet(lay.poses, "poses").to_pydict()
         self.registered = np.array(poses["registered"])
         self.R = [qvec_to_rotmat(q) if r else None for q, r in zip(poses["qvec"], poses["registered"])]
@@ -49,11 +65,37 @@ class Sequence:
             self._cache[f] = im
         return im
 
+    @staticmethod
+    def _truth_objects(lay: Layout) -> dict[int, dict]:
+        """The generator's moving vehicles as objects: their in-image boxes, occluded below the truth's visible
+        fraction."""
+        below = float(schema.load("truth_object_frames").meta["occluded_below"])
+        objs = schema.read_parquet(lay.truth / "objects.parquet", "truth_objects",
+                                   columns=["oid", "class_id", "moving"]).to_pydict()
+        cls = {o: c for o, c, mv in zip(objs["oid"], objs["class_id"], objs["moving"]) if mv}
+        of = schema.read_parquet(lay.truth / "object_frames.parquet", "truth_object_frames",
+                                 columns=["oid", "frame", "box", "visible_fraction"]).to_pydict()
+        rows: dict[int, list] = {}
+        for o, f, b, v in zip(of["oid"], of["frame"], of["box"], of["visible_fraction"]):
+            if o in cls:
+                rows.setdefault(o, []).append((f, b, v))
+        out = {}
+        for o, r in rows.items():
+            r.sort(key=lambda x: x[0])
+            out[o] = {"frames": np.array([x[0] for x in r]), "boxes": np.array([x[1] for x in r], float).reshape(-1, 4),
+                      "occluded": np.array([x[2] < below for x in r]), "class_id": cls[o]}
+        return out
+
     def objects(self) -> list[int]:
+        """Track ids, or the generator's object ids when scored against the truth."""
+        if self.ground_truth == "truth":
+            return sorted(self._gt)
         return sorted(set(self.tracks["track_id"]))
 
     def object(self, tid: int) -> dict:
-        """frames, boxes (N, 4), occluded (N,), class id of one track."""
+        """frames, boxes (N, 4), occluded (N,), class id of one object (a track, or a truth object)."""
+        if self.ground_truth == "truth":
+            return self._gt[tid]
         idx = [i for i, t in enumerate(self.tracks["track_id"]) if t == tid]
         return {
             "frames": np.array([self.tracks["frame"][i] for i in idx]),

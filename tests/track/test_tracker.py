@@ -66,3 +66,34 @@ def test_tracker_starts_where_the_whole_object_is_in_view():
     assert start_index({"boxes": boxes * [0, 1, 1, 1], "occluded": occluded}, (640, 480)) == 0
     # never visible: the first frame
     assert start_index({"boxes": boxes, "occluded": np.ones(5, bool)}, (640, 480)) == 0
+
+
+def test_generated_sequences_are_scored_against_their_truth(tiny_build):
+    """G_t of a generated sequence is the generator's truth: every moving vehicle's in-image box, absent below
+    90 % visible; the built tracks stay available, and a sequence without truth cannot be asked for it."""
+    import pyarrow.parquet as pq
+
+    from aatrack_core.errors import AatrackError
+
+    root = tiny_build.layout.root
+    truth = Sequence(tiny_build.manifest, root)
+    tracks = Sequence(tiny_build.manifest, root, "tracks")
+    assert truth.ground_truth == "truth" and tracks.ground_truth == "tracks"
+    of = pq.read_table(tiny_build.layout.truth / "object_frames.parquet").to_pydict()
+    objs = pq.read_table(tiny_build.layout.truth / "objects.parquet").to_pydict()
+    moving = {o for o, mv in zip(objs["oid"], objs["moving"]) if mv}
+    assert truth.objects() == sorted(moving & set(of["oid"]))
+    o = truth.objects()[0]
+    rows = sorted((f, b, v) for oo, f, b, v in zip(of["oid"], of["frame"], of["box"], of["visible_fraction"]) if oo == o)
+    obj = truth.object(o)
+    assert obj["frames"].tolist() == [r[0] for r in rows]
+    assert np.allclose(obj["boxes"], [r[1] for r in rows])
+    assert obj["occluded"].tolist() == [r[2] < 0.9 for r in rows]
+    assert tracks.objects() == sorted(set(pq.read_table(tiny_build.layout.tracks).column("track_id").to_pylist()))
+    (tiny_build.layout.truth / "object_frames.parquet").rename(tiny_build.layout.truth / "hidden.parquet")
+    try:
+        assert Sequence(tiny_build.manifest, root).ground_truth == "tracks"
+        with pytest.raises(AatrackError, match="only generated sequences have a truth"):
+            Sequence(tiny_build.manifest, root, "truth")
+    finally:
+        (tiny_build.layout.truth / "hidden.parquet").rename(tiny_build.layout.truth / "object_frames.parquet")
