@@ -101,16 +101,6 @@ class PF3DParams:
     slowed down, and the cuboid's box turned across it (seq0 object 45, IoU 0.85 -> 0.58 while the car waited).
     One run (with the structure mask), seq0 / seq1: dcf 0.453 / 0.530 -> 0.466 / 0.534, deep 0.472 / 0.516 ->
     0.487 / 0.514 (0: the mean velocity with heading_min_speed_m 0.4 gave dcf 0.462 / 0.536, deep 0.480 / 0.520)."""
-    box_occluded_fraction: float = 0.5
-    """The object is also occluded when this fraction of its predicted box (a 5 x 5 grid of the depth map) lies
-    behind structure. The particle rule alone missed cars going behind trees: the score's peak stays on the
-    visible part and then on the tree's edge, so the cluster never gets behind the structure (seq1 object 8: the
-    filter sat on the edge with rising confidence while the car went on). Before the structure mask, with this at
-    0.3, the freeze and the velocity memory (one run, dcf seq0 / seq1): 0.405 / 0.482 -> 0.406 / 0.497; at 0.1 /
-    0.2 (this and the freeze) 0.411 / 0.484 and 0.411 / 0.479; two runs at 0.4: 0.441 / 0.512 -> 0.442 / 0.520.
-    With the mask (the visible part is matched without the occluder), one run against 0.3: 0.4 gave dcf 0.475 /
-    0.528 -> 0.468 / 0.532, deep 0.486 / 0.524 -> 0.486 / 0.535; 0.5 dcf 0.473 / 0.521, deep 0.498 / 0.536; 0.7
-    deep 0.491 / 0.519."""
     freeze_fraction: float = 0.1
     """No appearance update while this fraction of the estimated box lies behind structure (the model would learn
     the occluder); the frame's confidence is halved, as for a hidden object."""
@@ -337,21 +327,26 @@ class Evidence:
 def classify_visibility(ev: Evidence, was_hidden: bool, p: PF3DParams, typical: float) -> tuple[Vis, list[str]]:
     """Every enter / leave rule of the hidden state, with the reasons that decided it (the search windows that
     turn HIDDEN into REACQUIRED run after this, in the filter). ``typical`` is the appearance model's typical
-    peak, the unit of the score thresholds."""
+    peak, the unit of the score thresholds.
+
+    Each rule was switched off in turn on the first sweep's eight variants, scored against the generator's truth
+    (``python -m bench.ablate_3d``, two runs, paired seeds; gain in pooled f_final, dcf / deep, tune half then
+    held-out half): the flat-score rule +0.009 / +0.005, -0.001 / +0.001; the reappearance score +0.005 / +0.006,
+    -0.006 / +0.001; no learning while partly hidden +0.005 / +0.003, -0.005 / -0.015. A second depth rule (the
+    object also hidden when half its predicted box lies behind structure, also rejecting search windows there)
+    gained +0.000 / +0.002 on the tune half and -0.000 / -0.012 on the held-out half beside the particle rule, and
+    was removed."""
     behind = ev.hidden_particles >= p.occluded_fraction
-    box_behind = ev.hidden_box >= p.box_occluded_fraction
     if was_hidden:
         seen = max(ev.score_at_prediction, ev.sm.confidence)
         faint = seen < p.reappear_score * typical
         reasons = [r for r, on in ((f"particles behind structure ({ev.hidden_particles:.2f})", behind),
-                                   (f"box behind structure ({ev.hidden_box:.2f})", box_behind),
                                    (f"score at the prediction {seen / typical:.2f} of typical", faint)) if on]
         if reasons:
             return Vis.HIDDEN, reasons
         reasons = ["clear of structure and scored again"]
     else:
         reasons = [r for r, on in ((f"particles behind structure ({ev.hidden_particles:.2f})", behind),
-                                   (f"box behind structure ({ev.hidden_box:.2f})", box_behind),
                                    ("flat score map", ev.flat)) if on]
         if reasons:
             return Vis.HIDDEN, reasons
@@ -550,8 +545,6 @@ class PF3D:
             if sm.confidence < need or (best is not None and sm.confidence <= best[0].confidence):
                 continue
             peak = sm.box[:2] + sm.box[2:] / 2
-            if self._box_hidden(f, peak, cz[0], size) >= p.box_occluded_fraction:
-                continue
             best = (sm, peak[None], cz, size)
         return best
 

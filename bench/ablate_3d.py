@@ -25,7 +25,6 @@ RUNS = int(os.environ.get("ABLATION_RUNS", "2"))
 
 RULES = {  # rule -> the parameters that switch it off
     "particle rule (50 % of the cluster behind structure)": {"occluded_fraction": 1.01},
-    "box rule (half the predicted box behind structure)": {"box_occluded_fraction": 1.01},
     "flat-score rule": {"flat_peak": 0.0, "flat_spread": 1.01},
     "reappearance score": {"reappear_score": 0.0},
     "search windows while hidden": {"redetect_windows": 0},
@@ -72,7 +71,7 @@ def main(only: list[str]) -> None:
                              "f_on": float(np.mean([base[k] for k in keys])),
                              "f_off": float(np.mean([abl[k] for k in keys])), "gain": float(d.mean()),
                              "gain_se": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan"),
-                             "sequences_gaining": sum(np.mean(v) > 0 for v in per_seq.values()),
+                             "sequences_gaining": int(sum(np.mean(v) > 0 for v in per_seq.values())),
                              "sequences": len(per_seq), "runs": len(d)})
         print(f"{rule}: " + ", ".join(f"{r['appearance']} {r['half']} {r['gain']:+.4f}" for r in rows if r["rule"] == rule),
               flush=True)

@@ -243,7 +243,7 @@ def test_the_visibility_rules_enter_and_leave_hidden():
 
     assert vis(False) is Vis.VISIBLE
     assert vis(False, hidden_particles=p.occluded_fraction) is Vis.HIDDEN
-    assert vis(False, hidden_box=p.box_occluded_fraction) is Vis.HIDDEN
+    assert vis(False, hidden_box=0.99) is Vis.PARTLY_HIDDEN  # the box alone does not hide it
     assert vis(False, flat=True) is Vis.HIDDEN
     assert vis(False, hidden_box=p.freeze_fraction) is Vis.PARTLY_HIDDEN
     # leaving: a flat map no longer matters, the score does
@@ -252,10 +252,9 @@ def test_the_visibility_rules_enter_and_leave_hidden():
     assert vis(True, score_at_prediction=faint, confidence=faint) is Vis.HIDDEN
     assert vis(True, score_at_prediction=faint, confidence=p.reappear_score) is Vis.VISIBLE
     assert vis(True, hidden_particles=p.occluded_fraction) is Vis.HIDDEN
-    assert vis(True, hidden_box=p.box_occluded_fraction) is Vis.HIDDEN
     assert vis(True, hidden_box=p.freeze_fraction) is Vis.PARTLY_HIDDEN
-    state, reasons = classify_visibility(_evidence(hidden_box=0.6, flat=True), False, p, 1.0)
-    assert len(reasons) == 2 and "box behind structure" in reasons[0]
+    state, reasons = classify_visibility(_evidence(hidden_particles=0.6, flat=True), False, p, 1.0)
+    assert state is Vis.HIDDEN and len(reasons) == 2 and "particles behind structure" in reasons[0]
 
 
 def test_the_filter_reports_its_states_through_an_occlusion():
