@@ -22,7 +22,8 @@ class Sequence:
     """``ground_truth`` says what the trackers are scored against (G_t): ``tracks`` the built tracks (the
     dataset's annotation: its boxes and occlusion flags), ``truth`` the generator's truth (every moving vehicle's
     box in the image; absent where less than 90 % of it is visible, the truth's occlusion rule), ``auto`` the
-    truth where the sequence has one (generated sequences), else the tracks."""
+    truth where the sequence has one (generated sequences) and no hand-made annotation was imported as its tracks,
+    else the tracks."""
 
     def __init__(self, manifest: mf.Manifest, root: Path, ground_truth: str = "auto"):
         if ground_truth not in GROUND_TRUTHS:
@@ -38,7 +39,9 @@ class Sequence:
         truth = lay.truth / "object_frames.parquet"
         if ground_truth == "truth" and not truth.exists():
             raise AatrackError(f"{truth} is missing: only generated sequences have a truth (use the tracks)")
-        self.ground_truth = "truth" if ground_truth != "tracks" and truth.exists() else "tracks"
+        # auto: a hand-made annotation imported as the tracks is the sequence's G_t; otherwise the truth if any
+        auto = "tracks" if manifest.source.tracks or not truth.exists() else "truth"
+        self.ground_truth = auto if ground_truth == "auto" else ground_truth
         if self.ground_truth == "truth":
             self._gt = self._truth_objects(lay)
         poses = schema.read_parquet(lay.poses, "poses").to_pydict()
