@@ -199,7 +199,8 @@ def track(
     runs: Annotated[int, typer.Option(help="Runs per tracker and object.")] = 5,
     video: Annotated[Optional[Path], typer.Option(help="With --object: write an overlay video (boxes, particles).")] = None,
     ground_truth: Annotated[str, typer.Option(help="Score against 'truth' (the generator's), 'tracks' (the built "
-                                                  "tracks) or 'auto' (the truth where there is one).")] = "auto",
+                                                  "tracks) or 'auto' (the truth where there is one and no hand-made "
+                                                  "annotation was imported as the tracks).")] = "auto",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="A 3d filter parameter as FIELD=VALUE "
                                                                     "(repeatable), e.g. redetect_windows=0.")] = None,
     out_dir: Annotated[Optional[Path], typer.Option("--out", help="Results folder (default: <root>/results, "
@@ -232,9 +233,6 @@ def track(
             params.append((k.strip(), tomllib.loads(f"v = {v.strip()}")["v"]))
         except tomllib.TOMLDecodeError:
             raise ConfigError(f"--set {kv}: the value must be a number, true/false or a quoted string") from None
-    from aatrack_track.run import filter_params
-
-    filter_params(params)
     if seqs == ["all"]:
         names = [m.name for m in mf.all_manifests() if (r / m.name / "tracks.parquet").exists()]
     elif seqs == ["sweep"]:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from aatrack_core import manifest as mf
+from aatrack_core.errors import ConfigError
 from aatrack_core.fsutil import atomic_write_text
 from aatrack_core.ui import progress
 
@@ -136,7 +137,7 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
                         jobs.append((name, str(root), cfg.ground_truth, tid, v, a, cfg.seed + 1000 * r + tid,
                                      cfg.params))
     if len(set(label.values())) < len(label):
-        raise ValueError(f"two of the sequences share a manifest name: {', '.join(names)}")
+        raise ConfigError(f"two of the sequences share a manifest name: {', '.join(names)}")
     workers = cfg.workers or min(os.cpu_count() or 1, 2)
     results = []
     if workers > 1:
