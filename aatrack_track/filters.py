@@ -65,8 +65,13 @@ class PF3DParams:
     neff_frac: float = 0.5
     occlusion_margin_m: float = 2.0
     """A particle is occluded when the depth map is this much nearer than the particle."""
-    occluded_fraction: float = 0.5
-    """The object is occluded when at least this fraction of its cluster's particles are occluded (50 % rule)."""
+    occluded_fraction: float | None = None
+    """The paper's depth test (SPEC §5, its 50 % rule): with a value, the object is hidden when at least this
+    fraction of its cluster's particles are occluded, and leaves the hidden state only below it. Off (None) by
+    default: on the first sweep, scored against the truth (``python -m bench.ablate_3d particle``, two runs, paired
+    seeds), switching it off at 0.5 gained +0.003 / -0.001 (dcf / deep) on the tune half and +0.007 / +0.009 on the
+    held-out half; the flat-score rule and the search windows carry the occlusions. ``--set occluded_fraction=0.5``
+    runs the method as the paper describes it."""
     flat_peak: float = 0.25
     """Flat-score rule: a peak below this fraction of the appearance model's typical peak means no target in view.
     Measured (one run, seq0 / seq1): as an absolute 0.3 it declared the deep model's target hidden in 49 % of the
@@ -336,7 +341,7 @@ def classify_visibility(ev: Evidence, was_hidden: bool, p: PF3DParams, typical: 
     object also hidden when half its predicted box lies behind structure, also rejecting search windows there)
     gained +0.000 / +0.002 on the tune half and -0.000 / -0.012 on the held-out half beside the particle rule, and
     was removed."""
-    behind = ev.hidden_particles >= p.occluded_fraction
+    behind = p.occluded_fraction is not None and ev.hidden_particles >= p.occluded_fraction
     if was_hidden:
         seen = max(ev.score_at_prediction, ev.sm.confidence)
         faint = seen < p.reappear_score * typical

@@ -236,11 +236,13 @@ def test_the_visibility_rules_enter_and_leave_hidden():
     the box behind structure is measured but not learnt."""
     from aatrack_track.filters import Vis, classify_visibility
 
-    p = PF3DParams()
+    p = dataclasses.replace(PF3DParams(), occluded_fraction=0.5)  # the paper's 50 % rule switched on
 
     def vis(was_hidden, **kw):
         return classify_visibility(_evidence(**kw), was_hidden, p, 1.0)[0]
 
+    # off by default: the particles' share behind structure alone does not hide the target
+    assert classify_visibility(_evidence(hidden_particles=0.99), False, PF3DParams(), 1.0)[0] is Vis.VISIBLE
     assert vis(False) is Vis.VISIBLE
     assert vis(False, hidden_particles=p.occluded_fraction) is Vis.HIDDEN
     assert vis(False, hidden_box=0.99) is Vis.PARTLY_HIDDEN  # the box alone does not hide it
