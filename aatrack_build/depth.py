@@ -6,6 +6,9 @@ cluster becomes a solid convex hull (trees, buildings), written as
 ``depth/structure.ply`` and ray-cast per frame with Open3D; points seen in only two
 images are left out. Two-view stereo with registered neighbours adds what the
 sparse points miss (``StereoStructure``: voxels that several frames see solid).
+Each frame's structure edges are then snapped to the frame's own image
+(``refine_structure``, GrabCut in a band of a few pixels round them): an occluder's
+outline decides whether a car beside it counts as hidden.
 (A height field of columns was tried first: on the tiny sequence it marked 11 %
 of pure ground as structure at 83 % structure recall; hulls gave 3 % at 75 %. A
 rule that grew pieces of fewer than 40 points, measured on seq1 alone, went when
@@ -89,6 +92,21 @@ class Config:
     84.9 / 16.4 -> 83.9 / 5.6 -> 83.0 / 3.8 and on 5000 92.2 / 4.1 -> 91.5 / 1.8 -> 90.4 / 1.3; carving share
     0.5 -> 0.25: 5004 81.2 / 3.1, 5000 89.4 / 1.0; cubes 0.7 -> 0.5 lost recall (5004 77.4, 5000 81.4). With
     these: 5002 89.6 / 0.8, 5006 90.2 / 2.3."""
+    refine_edges: bool = True
+    """Snap each frame's structure edges to the frame's own image (``refine_structure``): the hulls and voxels
+    put a canopy's edge a few pixels off its true outline, inwards where few points reached the edge (a forward
+    pass), outwards where a hull's straight side spans a ragged edge (a hover), and a car half under that edge is
+    then called clear or hidden by those pixels. Measured by the tracks stage's occlusion-flag F1 against the
+    truth: with the truth's structure label inside a band of 2 or 5 cells round the built edges (an oracle) four
+    variants went from 0.78-0.79 to 0.87-0.95; the refinement itself, chosen on the sweep's tune half (band 2 / 3
+    / 5 cells at stride 2: median 0.913 / 0.917 / 0.902, worst 0.834 / 0.851 / 0.848; before 0.818, worst 0.780),
+    gave the held-out half 0.901 median, worst 0.795 (before 0.818, 0.576)."""
+    refine_band_px: float = 6.0
+    """Only cells within this many pixels of a built edge may change label (GrabCut decides there, its colour
+    models learnt from the frame's sure structure and sure background): a real edge moves by a few pixels, a
+    whole canopy or roof is not invented or erased."""
+    refine_iterations: int = 3
+    """GrabCut iterations per frame."""
     stereo_height_margin_m: float = 2.0
     """Stereo structure is no higher than the sparse cloud's tallest (99.5th percentile) plus this: a false match
     with a large disparity floats a voxel between the camera and the scene (on a generated hover at 40 m, voxels
@@ -100,8 +118,9 @@ def outputs(layout: Layout) -> list[Path]:
 
 
 def inputs(layout: Layout, m: mf.Manifest, cfg: Config) -> list[Path]:
-    """The frames themselves (stereo reads them) and the detections (their boxes are no structure)."""
-    if not cfg.stereo or not layout.frames.exists():
+    """The frames themselves (stereo and the edge refinement read them) and the detections (their boxes are no
+    structure)."""
+    if not (cfg.stereo or cfg.refine_edges) or not layout.frames.exists():
         return []
     names = schema.read_parquet(layout.frames, "frames", columns=["image_name"]).to_pydict()["image_name"]
     images = mf.input_paths(m, layout)[1]
@@ -196,22 +215,59 @@ class Baker:
         if self.scene is not None:
             self.scene.add(V, F)
 
-    def bake(self, R: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+    def bake(self, R: np.ndarray, t: np.ndarray, image: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The frame's grid: depth, structure and valid cells; with the frame's ``image`` the structure's edges
+        are refined on it (``refine_structure``)."""
         C = -R.T @ t
         zg = ground_depth(self.K, R, t, self.uv)
-        depth = np.where(np.isfinite(zg), zg, np.inf).astype(np.float32)
-        struct = np.zeros(len(depth), bool)
+        ground = np.where(np.isfinite(zg), zg, np.inf).astype(np.float32)
+        depth, struct = ground, np.zeros(len(ground), bool)
+        shp = (self.gh, self.gw)
         if self.scene is not None:
             dirs = (self.rays_c @ R.astype(np.float32)).astype(np.float32)
             rays = np.concatenate([np.broadcast_to(C.astype(np.float32), dirs.shape), dirs], 1)
             hit = self.scene.cast(rays)["t"]
-            struct = hit < depth - self.cfg.structure_label_m
-            depth = np.where(struct, hit, depth)
+            struct = hit < ground - self.cfg.structure_label_m
+            depth = np.where(struct, hit, ground)
+            if image is not None and self.cfg.refine_edges and struct.any():
+                band = max(1, int(round(self.cfg.refine_band_px / self.stride)))
+                s2, d2 = refine_structure(image, struct.reshape(shp), depth.reshape(shp), band,
+                                          self.cfg.refine_iterations)
+                struct = s2.ravel()
+                depth = np.where(struct, d2.ravel(), ground)
         valid = np.isfinite(depth) & (depth < self.cfg.max_ground_range_m)
         depth = np.where(valid, depth, 0)
-        shp = (self.gh, self.gw)
         return {"depth": depth.reshape(shp).astype(np.float16), "structure": np.packbits(struct),
                 "valid": np.packbits(valid), "structure_fraction": float(struct.mean())}
+
+
+def refine_structure(image: np.ndarray, struct: np.ndarray, depth: np.ndarray, band: int,
+                     iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Move a structure mask's edges onto the image's own (OpenCV's GrabCut, initialised from the mask).
+
+    Cells farther than ``band`` cells inside the mask are sure structure, farther outside sure background; the
+    band between is labelled by the colour models GrabCut learns from them. A cell that becomes structure takes the
+    depth of the nearest structure within the band (its occluder's surface); ``depth`` is the grid's depth with
+    structure. ``image`` is the frame (BGR, any size: it is resampled onto the grid). Deterministic: OpenCV's
+    random generator is reseeded for every frame."""
+    import cv2
+
+    gh, gw = struct.shape
+    k = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+    su = struct.astype(np.uint8)
+    sure_fg = cv2.erode(su, k) > 0
+    sure_bg = ~(cv2.dilate(su, k) > 0)
+    if sure_fg.sum() < 20 or sure_bg.sum() < 20:  # too little of either to learn its colours from
+        return struct, depth
+    img = cv2.resize(image, (gw, gh), interpolation=cv2.INTER_AREA)
+    mask = np.where(sure_fg, cv2.GC_FGD, np.where(sure_bg, cv2.GC_BGD,
+                                                    np.where(struct, cv2.GC_PR_FGD, cv2.GC_PR_BGD))).astype(np.uint8)
+    cv2.setRNGSeed(0)
+    cv2.grabCut(img, mask, None, np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
+    out = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+    nearest = cv2.erode(np.where(struct, depth, np.float32(np.inf)).astype(np.float32), k)  # nearest = smallest
+    out &= np.isfinite(nearest) | struct
+    return out, np.where(struct, depth, nearest).astype(np.float32)
 
 
 class StereoStructure:
@@ -248,14 +304,7 @@ class StereoStructure:
                                      np.ones(len(self.uv))])
 
     def _image(self, i: int) -> np.ndarray:
-        import cv2
-
-        img = cv2.imread(str(self.images / self.names[i]))
-        if img is None:
-            from aatrack_core.errors import InputError
-
-            raise InputError(self.images / self.names[i], "cannot read the frame for stereo")
-        return img
+        return _frame(self.images / self.names[i])
 
     def stereo(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Frame i's stereo depth and uncertainty on the grid (NaN without a match or partner), and which cells
@@ -365,8 +414,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     todo = [i for i in reg if not (work / "maps" / f"{i:06d}.npz").exists()]
     if len(todo) < len(reg):
         info(f"  resuming: {len(reg) - len(todo)} of {len(reg)} depth maps already baked")
+    images = mf.input_paths(m, layout)[1]
     for i in progress(todo, f"baking depth {m.name}"):
-        out = baker.bake(qvec_to_rotmat(poses["qvec"][i]), np.array(poses["tvec"][i]))
+        image = _frame(images / frames["image_name"][i]) if cfg.refine_edges else None
+        out = baker.bake(qvec_to_rotmat(poses["qvec"][i]), np.array(poses["tvec"][i]), image)
         tmp = work / "maps" / f".{i:06d}.tmp.npz"
         np.savez_compressed(tmp, depth=out["depth"], structure=out["structure"], valid=out["valid"])
         tmp.replace(work / "maps" / f"{i:06d}.npz")
@@ -406,6 +457,17 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
          f"mean structure fraction {np.nanmean(rows['structure_fraction']):.3f}"
          + (f"; no depth for unregistered frames {unreg}" if unreg else ""))
     return layout.depth
+
+
+def _frame(path: Path) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(str(path))
+    if img is None:
+        from aatrack_core.errors import InputError
+
+        raise InputError(path, "cannot read the frame (the depth stage reads every frame)")
+    return img
 
 
 def _sha(p: Path) -> str:

@@ -70,3 +70,42 @@ def test_hulls_shrink_by_grow_m():
         assert V[:, 2].min() >= used[:, 2].min() - 1e-3
         reach, pts = _reach(V, used.mean(0)), _reach(used, used.mean(0))
         assert abs(reach - (pts + cfg.grow_m)) < 0.05, (n, z, reach, pts)
+
+
+def _canopy_scene(seed=0):
+    """A textured canopy (dark green disc) over a grey road with a red car half under its edge, 160 x 120 px."""
+    rng = np.random.default_rng(seed)
+    img = np.full((120, 160, 3), (128, 128, 128), np.uint8) + rng.integers(-12, 12, (120, 160, 3)).astype(np.uint8)
+    img[70:90, 88:120] = (40, 40, 200)  # the car (BGR red), its left part under the canopy
+    v, u = np.mgrid[0:120, 0:160]
+    canopy = (u - 60) ** 2 + (v - 60) ** 2 < 36 ** 2
+    leaves = np.stack([rng.integers(20, 60, (120, 160)), rng.integers(90, 150, (120, 160)),
+                       rng.integers(20, 60, (120, 160))], -1).astype(np.uint8)
+    img[canopy] = leaves[canopy]
+    return img, canopy
+
+
+def test_edge_refinement_moves_a_structure_edge_onto_the_image():
+    """A canopy's silhouette built a few pixels too small on one side and too large on the other snaps to the
+    canopy's outline; cells beyond the band keep their label; the car's pixels stay clear; reruns are identical."""
+    img, canopy = _canopy_scene()
+    v, u = np.mgrid[0:120, 0:160]
+    built = (u - 57) ** 2 + (v - 60) ** 2 < 33 ** 2  # 6 px short on the right (over the car), 0 px on the left
+    built |= (u < 28) & (abs(v - 60) < 8)  # and a ragged stub sticking out on the left, 4 px past the outline
+    z = np.where(built, 20.0, 50.0).astype(np.float32)
+    band = 4
+    s, d = depth.refine_structure(img, built, z, band, 3)
+    wrong_before, wrong_after = (built != canopy).sum(), (s != canopy).sum()
+    assert wrong_after < 0.4 * wrong_before, (wrong_before, wrong_after)
+    # the car's pixels outside the canopy stay background; new structure cells take the structure's depth
+    car = np.zeros_like(canopy)
+    car[70:90, 88:120] = True
+    assert not (s & car & ~canopy).any()
+    assert np.all(d[s & ~built] == 20.0)
+    # only the band may change
+    import cv2
+    k = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+    far = (cv2.erode(built.astype(np.uint8), k) > 0) | ~(cv2.dilate(built.astype(np.uint8), k) > 0)
+    assert np.array_equal(s[far], built[far])
+    s2, d2 = depth.refine_structure(img, built, z, band, 3)
+    assert np.array_equal(s, s2) and np.array_equal(d, d2)
