@@ -98,9 +98,10 @@ class Config:
     pass), outwards where a hull's straight side spans a ragged edge (a hover), and a car half under that edge is
     then called clear or hidden by those pixels. Measured by the tracks stage's occlusion-flag F1 against the
     truth: with the truth's structure label inside a band of 2 or 5 cells round the built edges (an oracle) four
-    variants went from 0.78-0.79 to 0.87-0.95; the refinement itself, chosen on the sweep's tune half (band 2 / 3
-    / 5 cells at stride 2: median 0.913 / 0.917 / 0.902, worst 0.834 / 0.851 / 0.848; before 0.818, worst 0.780),
-    gave the held-out half 0.901 median, worst 0.795 (before 0.818, 0.576). Tried beside it and not kept: the
+    variants went from 0.78-0.79 to 0.87-0.95; the refinement itself, chosen on the even seeds of both sweeps
+    (5000-5006, 5100-5106; band 2 / 3 / 5 cells at stride 2, refining the baked maps: median 0.913 / 0.917 /
+    0.902, worst 0.834 / 0.851 / 0.848; before 0.818, worst 0.780), gave the odd seeds 0.900 median, worst 0.778
+    (before 0.818, 0.576), built in the stage. Tried beside it and not kept: the
     detection boxes' cells as probable background inside the band and the built structure (a hull spilling over
     a visible car), neutral on the tune half (seed 5004 0.938 -> 0.962, the other six within -0.005)."""
     refine_band_px: float = 6.0

@@ -70,8 +70,10 @@ class PF3DParams:
     fraction of its cluster's particles are occluded, and leaves the hidden state only below it. Off (None) by
     default: on the first sweep, scored against the truth (``python -m bench.ablate_3d particle``, two runs, paired
     seeds), switching it off at 0.5 gained +0.003 / -0.001 (dcf / deep) on the tune half and +0.007 / +0.009 on the
-    held-out half; the flat-score rule and the search windows carry the occlusions. ``--set occluded_fraction=0.5``
-    runs the method as the paper describes it."""
+    held-out half (pooled over the whole sweep, ``aatrack track sweep --runs 2 --variant 3d``: 0.532 / 0.584 with
+    it, 0.537 / 0.588 without; on the second sweep, not used for the choice, 0.619 / 0.642 and 0.613 / 0.642: a
+    rule that is worth nothing either way). The flat-score rule and the search windows carry the occlusions.
+    ``--set occluded_fraction=0.5`` runs the method as the paper describes it."""
     flat_peak: float = 0.25
     """Flat-score rule: a peak below this fraction of the appearance model's typical peak means no target in view.
     Measured (one run, seq0 / seq1): as an absolute 0.3 it declared the deep model's target hidden in 49 % of the
