@@ -72,7 +72,8 @@ class PF3DParams:
     seeds), switching it off at 0.5 gained +0.003 / -0.001 (dcf / deep) on the tune half and +0.007 / +0.009 on the
     held-out half (pooled over the whole sweep, ``aatrack track sweep --runs 2 --variant 3d``: 0.532 / 0.584 with
     it, 0.537 / 0.588 without; on the second sweep, not used for the choice, 0.619 / 0.642 and 0.613 / 0.642: a
-    rule that is worth nothing either way). The flat-score rule and the search windows carry the occlusions.
+    rule that is worth nothing either way; after the depth maps' edge refinement, switched on: +0.001 / +0.000
+    tune, +0.008 / -0.016 held-out). The flat-score rule and the search windows carry the occlusions.
     ``--set occluded_fraction=0.5`` runs the method as the paper describes it."""
     flat_peak: float = 0.25
     """Flat-score rule: a peak below this fraction of the appearance model's typical peak means no target in view.

@@ -4,7 +4,8 @@ Runs the 3d variant over every built sweep variant (``aatrack sweep``) with the 
 each rule switched off, the same seeds for both (paired runs), and writes ``bench/out/ablation_3d.{json,md}``:
 pooled f_final per appearance model for the tune half (even seeds) and the held-out half (odd seeds), and the
 paired difference "rule on - rule off". A rule is kept when it pays on the tune half; the held-out half shows
-whether that holds.
+whether that holds. A rule that is off by default (``SWITCHED_ON``) is measured the other way round: its runs
+switch it on.
 """
 
 from __future__ import annotations
@@ -23,8 +24,10 @@ OUT = Path(__file__).resolve().parent / "out"
 ROOT = Path(os.environ.get("AATRACK_BUILD", "build"))
 RUNS = int(os.environ.get("ABLATION_RUNS", "2"))
 
+SWITCHED_ON = {  # rule off by default -> the parameters that switch it on
+    "particle rule (50 % of the cluster behind structure)": {"occluded_fraction": 0.5},
+}
 RULES = {  # rule -> the parameters that switch it off
-    "particle rule (50 % of the cluster behind structure)": {"occluded_fraction": 1.01},
     "flat-score rule": {"flat_peak": 0.0, "flat_spread": 1.01},
     "reappearance score": {"reappear_score": 0.0},
     "search windows while hidden": {"redetect_windows": 0},
@@ -55,20 +58,21 @@ def main(only: list[str]) -> None:
     apps = ("dcf", "deep")
     base = _scores(run_all(names, ROOT, RunConfig(runs=RUNS, variants=("3d",), appearance=apps)))
     rows = []
-    for rule, off in RULES.items():
+    for rule, change in {**RULES, **SWITCHED_ON}.items():
         if only and not any(o in rule for o in only):
             continue
-        abl = _scores(run_all(names, ROOT, RunConfig(runs=RUNS, variants=("3d",), appearance=apps,
-                                                     params=tuple(off.items()))))
+        other = _scores(run_all(names, ROOT, RunConfig(runs=RUNS, variants=("3d",), appearance=apps,
+                                                       params=tuple(change.items()))))
+        on, abl = (other, base) if rule in SWITCHED_ON else (base, other)
         for a in apps:
             for half in ("tune", "held-out"):
                 keys = [k for k in base if k[2] == a and _half(k[0]) == half]
-                d = np.array([base[k] - abl[k] for k in keys])
+                d = np.array([on[k] - abl[k] for k in keys])
                 per_seq = {}
                 for k, x in zip(keys, d):
                     per_seq.setdefault(k[0], []).append(x)
-                rows.append({"rule": rule, "off": off, "appearance": a, "half": half,
-                             "f_on": float(np.mean([base[k] for k in keys])),
+                rows.append({"rule": rule, "change": change, "default": "off" if rule in SWITCHED_ON else "on",
+                             "appearance": a, "half": half, "f_on": float(np.mean([on[k] for k in keys])),
                              "f_off": float(np.mean([abl[k] for k in keys])), "gain": float(d.mean()),
                              "gain_se": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan"),
                              "sequences_gaining": int(sum(np.mean(v) > 0 for v in per_seq.values())),
@@ -77,15 +81,17 @@ def main(only: list[str]) -> None:
               flush=True)
     OUT.mkdir(parents=True, exist_ok=True)
     atomic_write_text(OUT / "ablation_3d.json", json.dumps({"runs": RUNS, "rows": rows}, indent=1))
-    lines = ["| rule | off as | dcf tune | dcf held-out | deep tune | deep held-out |", "|---|---|---|---|---|---|"]
+    lines = ["| rule | measured against | dcf tune | dcf held-out | deep tune | deep held-out |",
+             "|---|---|---|---|---|---|"]
     for rule in dict.fromkeys(r["rule"] for r in rows):
         cells = []
         for a in apps:
             for half in ("tune", "held-out"):
                 r = next(x for x in rows if x["rule"] == rule and x["appearance"] == a and x["half"] == half)
                 cells.append(f"{r['gain']:+.3f} ± {r['gain_se']:.3f} ({r['sequences_gaining']}/{r['sequences']})")
-        off = ", ".join(f"{k}={v}" for k, v in RULES[rule].items())
-        lines.append(f"| {rule} | `{off}` | " + " | ".join(cells) + " |")
+        change = ", ".join(f"{k}={v}" for k, v in {**RULES, **SWITCHED_ON}[rule].items())
+        how = "on as" if rule in SWITCHED_ON else "off as"
+        lines.append(f"| {rule} | {how} `{change}` | " + " | ".join(cells) + " |")
     lines += ["", f"Gain = pooled f_final with the rule minus without it (paired: same objects and seeds, {RUNS} runs), "
               "± its standard error; (k/n): sequences whose mean gain is positive."]
     atomic_write_text(OUT / "ablation_3d.md", "\n".join(lines) + "\n")
