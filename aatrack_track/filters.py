@@ -111,7 +111,9 @@ class PF3DParams:
     0.487 / 0.514 (0: the mean velocity with heading_min_speed_m 0.4 gave dcf 0.462 / 0.536, deep 0.480 / 0.520)."""
     freeze_fraction: float = 0.1
     """No appearance update while this fraction of the estimated box lies behind structure (the model would learn
-    the occluder); the frame's confidence is halved, as for a hidden object."""
+    the occluder); the frame's confidence is halved, as for a hidden object. The estimate still follows the score
+    map there: coasting on the prediction instead (first sweep against the truth, paired, 2 runs, dcf / deep) lost
+    -0.006 / -0.015 on the tune half and -0.047 / -0.085 on the held-out half."""
     redetect_windows: int = 8
     """While occluded, also search this many windows over the particle cloud (the prediction's own window aside):
     occlusions last 10-25 frames and cars turn at the ring, so the object reappears several of its sizes from
