@@ -66,13 +66,25 @@ class Config:
     heading_half_window: int = 5
     """A vehicle's heading is the direction of its path's motion from this many frames before to as many after
     (1, the plain central difference, swung buses round at the image border: seq1 occlusion F1 0.756 -> 0.775)."""
+    border_px: float = 2.0
+    """A box edge this close to the image border is cut by it (the box covers the visible part only)."""
+    unclip_max_frames: int = 1000
+    """A cut box is completed from the track's nearest box clear of the border within this many frames. The moving
+    rule is the one user: the parked cars it must reject keep their apparent size for as long as a hover lasts
+    (10 frames left the tune half's parked drift at 2.4 m, unbounded 1.4 m). The path and the occlusion evidence
+    keep the plain cast: completing a turning car's box from a frame far off moved the tune half's 5104 cuboids off
+    its trees (occlusion F1 0.908 -> 0.856)."""
     min_detections: int = 5
     """Tracks with fewer detections are dropped."""
-    moving_min_extent_m: float = 3.0
+    moving_min_extent_m: float = 2.0
     """Moving-object rule: a track is moving when its ground positions span at least this many metres: more than a
-    parked car's position drifts while the view turns round it (2.0-2.9 m, smoothed, for the parked cars of a
-    forward flight over a lot). 1 m raised one tune-half variant's moving recall (seed 5006, 0.852 -> 0.926) and
-    cost a held-out one's precision (5005, lawnmower, 1.0 -> 0.75: two short parked tracks), so it stays 3 m ..."""
+    parked car's position drifts while the view moves round it. Measured as the smoothed extent of the pure parked
+    tracks (one object each, at least 5 detections): with boxes cut by the image border cast as they are, up to
+    2.4 m on the tune half (even seeds) and 2.9 m held-out, so the rule needed 3 m; with the cut boxes completed
+    (``unclipped_positions``) 1.4 m tune, 1.3 m held-out. 2 m chosen on the tune half: moving recall median /
+    worst 0.945 / 0.852 -> 0.969 / 0.889 there, held-out 0.937 / 0.769 -> 0.979 / 0.769; moving precision 1.0
+    tune, held-out worst 1.0 -> 0.833 (seed 5005: a five-detection track that mixes a parked car with a passer-by).
+    A car that moves less than this while in view (a queue at a junction) reads as parked ..."""
     moving_min_speed_ms: float = 1.0
     """... and in a quarter of its track it moves faster than this (parked cars are distractors). Both are
     measured on the ground path smoothed over ``moving_smooth_s`` and speeds over ``moving_baseline_s`` ..."""
@@ -267,6 +279,43 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, colour: np.ndarra
     return [t["ids"] for t in tracks]
 
 
+def unclipped_positions(groups: list[list[int]], det: dict, cams: Cameras, cfg: Config, W: int, H: int) -> np.ndarray:
+    """Ground positions of the detections, those of boxes cut by the image border recast from a whole box.
+
+    A detector's box of a vehicle half out of the frame covers its visible part only, so its centre lies up to
+    half a vehicle inside the true one: a parked car entering and leaving a forward flight's view drifted 2-3 m
+    (smoothed; 0.2-0.4 m from its boxes inside the image), enough to pass for a slow mover. The cut box keeps its
+    edge inside the image and takes the cut side's size from the track's nearest box clear of the border (the
+    object's apparent size changes slowly); a track with no such box within ``unclip_max_frames`` keeps its cast."""
+    xy = det["_xy"].copy()
+    fr = np.asarray(det["frame"])
+    B = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
+    m = cfg.border_px
+    cut = np.column_stack([B[:, 0] <= m, B[:, 1] <= m, B[:, 0] + B[:, 2] >= W - m, B[:, 1] + B[:, 3] >= H - m])
+    for ids in groups:
+        ids = np.asarray(ids)
+        clear = ids[~cut[ids].any(1)]
+        if not len(clear):
+            continue
+        for i in ids[cut[ids].any(1)]:
+            j = clear[np.argmin(np.abs(fr[clear] - fr[i]))]
+            if abs(fr[j] - fr[i]) > cfg.unclip_max_frames or not cams.ok[fr[i]]:
+                continue
+            x0, y0, w, h = B[i]
+            x1, y1 = x0 + w, y0 + h
+            l, t, r, b = cut[i]
+            if l and not r:
+                x0 = x1 - max(w, B[j, 2])
+            elif r and not l:
+                x1 = x0 + max(w, B[j, 2])
+            if t and not b:
+                y0 = y1 - max(h, B[j, 3])
+            elif b and not t:
+                y1 = y0 + max(h, B[j, 3])
+            xy[i] = cams.to_ground(int(fr[i]), np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]), cfg.centre_height_m)[0]
+    return xy
+
+
 def box_colours(frames: dict, det: dict, image_dir: Path) -> np.ndarray:
     """Mean CIELAB colour of the central half of every box (one decode per frame)."""
     import cv2
@@ -397,6 +446,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         return n_vis <= cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1
 
     groups = stitch([g for g in groups if len(g) >= 2], det, xy, colour, cfg, m.sample_rate_hz, plausible)
+    xy_whole = unclipped_positions(groups, det, cams, cfg, W, H)
     boxes = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
     cls = np.array(det["class_id"])
     rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
@@ -408,7 +458,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             continue
         fr = np.array([det["frame"][i] for i in ids])
         P = xy[ids]
-        extent, sp = ground_motion(fr, P, m.sample_rate_hz, cfg)
+        extent, sp = ground_motion(fr, xy_whole[ids], m.sample_rate_hz, cfg)
         speed = float(np.median(sp))
         c = int(np.bincount(cls[ids]).argmax())
         if extent < cfg.moving_min_extent_m or np.percentile(sp, 75) < cfg.moving_min_speed_ms:
@@ -464,7 +514,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 i = det_at[f]
                 b = boxes[i]
                 src, did = "detected", int(i)
-                at_border = b[0] <= 2 or b[1] <= 2 or b[0] + b[2] >= W - 2 or b[1] + b[3] >= H - 2
+                m_ = cfg.border_px
+                at_border = b[0] <= m_ or b[1] <= m_ or b[0] + b[2] >= W - m_ or b[1] + b[3] >= H - m_
                 if cfg.use_cut and not at_border and ratio[f] < cfg.cut_ratio * usual and (
                         not cfg.cut_needs_structure or _structure_near(depth, f, b, exp[f][1], cfg)):
                     ev.append("cut")
@@ -507,7 +558,9 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
 def ground_motion(fr: np.ndarray, P: np.ndarray, fps: float, cfg: Config) -> tuple[float, np.ndarray]:
     """Extent (m) of a track's smoothed ground path and its speeds (m/s) over the moving-rule's baseline."""
-    half = max(int(round(cfg.moving_smooth_s * fps / 2)), 0)
+    # a window of at most a quarter of the track: the median's truncated windows at the ends would otherwise
+    # halve the extent of a short glimpse (5 detections of a car crossing 5 m read 1.2-2.2 m with windows of 5)
+    half = min(max(int(round(cfg.moving_smooth_s * fps / 2)), 0), (len(fr) - 1) // 4)
     S = np.column_stack([_moving_median(fr, P[:, k], half) for k in range(2)])
     extent = float(np.max(np.linalg.norm(S[:, None] - S[None], axis=2)))
     base = min(max(int(round(cfg.moving_baseline_s * fps)), 1), int(fr[-1] - fr[0]))

@@ -47,3 +47,44 @@ def test_a_parked_cars_jittered_boxes_do_not_make_it_move():
     stop_go[50:, 0] += 8.0
     _, sp = tracks.ground_motion(fr, stop_go, 5.0, cfg)
     assert sp.max() > 2.0
+
+
+def _nadir_cams(n, step_m, W=960, H=540):
+    """n nadir cameras 50 m up (10 px per metre), moving along x by step_m a frame."""
+    return tracks.Cameras({"registered": [True] * n, "qvec": [[0.0, 1.0, 0.0, 0.0]] * n,
+                           "tvec": [[-k * step_m, 0.0, 50.0] for k in range(n)],  # t = -R C, R = diag(1, -1, -1)
+                           "fx": [500.0] * n, "fy": [500.0] * n, "cx": [W / 2] * n, "cy": [H / 2] * n})
+
+
+def test_a_parked_car_leaving_the_frame_does_not_drift_with_its_cut_boxes():
+    cfg = tracks.Config()
+    W, H, n = 960, 540, 40
+    cams = _nadir_cams(n, 1.5)  # a forward flight at 7.5 m/s
+    car = np.array([-20.0, 0.0])  # parked, in view at first, then leaving across the left border
+    det = {k: [] for k in ("frame", "x", "y", "w", "h")}
+    for f in range(n):
+        b, _ = cams.box_of(f, car, 0.0, (4.4, 1.8, 1.45))
+        x0, y0, x1, y1 = max(b[0], 0), max(b[1], 0), min(b[0] + b[2], W), min(b[1] + b[3], H)
+        if x1 - x0 < 12:
+            break
+        for k, v in zip(("frame", "x", "y", "w", "h"), (f, x0, y0, x1 - x0, y1 - y0)):
+            det[k].append(v)
+    fr = np.array(det["frame"])
+    cut = np.array(det["x"]) <= cfg.border_px
+    assert cut.sum() >= 2 and (~cut).sum() >= 10  # the car is seen whole, then cut by the border
+    uv = np.column_stack([np.array(det["x"]) + np.array(det["w"]) / 2, np.array(det["y"]) + np.array(det["h"]) / 2])
+    det["_xy"] = np.vstack([cams.to_ground(int(f), uv[k:k + 1], cfg.centre_height_m) for k, f in enumerate(fr)])
+    plain = np.linalg.norm(det["_xy"] - det["_xy"][0], axis=1).max()
+    whole = tracks.unclipped_positions([list(range(len(fr)))], det, cams, cfg, W, H)
+    assert plain > 1.0  # the cut boxes' centres walk inwards with the visible part
+    assert np.linalg.norm(whole - whole[0], axis=1).max() < 0.3
+    extent, _ = tracks.ground_motion(fr, whole, 5.0, cfg)
+    assert extent < 0.5 * cfg.moving_min_extent_m
+
+
+def test_a_short_glimpse_of_a_passing_car_reads_its_whole_extent():
+    cfg = tracks.Config()
+    fr = np.arange(5)
+    P = np.column_stack([fr * 1.2, np.zeros(5)])  # 6 m/s at 5 fps: 4.8 m in five detections
+    extent, sp = tracks.ground_motion(fr, P, 5.0, cfg)
+    assert extent > 0.7 * 4.8 and extent > cfg.moving_min_extent_m and np.percentile(sp, 75) > 0.7 * 6.0
