@@ -152,12 +152,15 @@ def tracks(layout: Layout) -> dict:
     recall = sel_tp / max(len(truth_moving), 1)
     # occlusion flags on rows whose object is known and in the image
     tp = fp = fn = 0
-    for t, f, occ in zip(tr["track_id"], tr["frame"], tr["occluded"]):
+    fp_by: dict[str, int] = {}
+    for t, f, occ, ev in zip(tr["track_id"], tr["frame"], tr["occluded"], tr["evidence"]):
         o = major.get(t)
         v = vis.get((o, f))
         if o is None or v is None:
             continue
         true_occ = v < 0.9
+        if occ and not true_occ:
+            fp_by[ev] = fp_by.get(ev, 0) + 1
         tp += occ and true_occ
         fp += occ and not true_occ
         fn += (not occ) and true_occ
@@ -165,10 +168,52 @@ def tracks(layout: Layout) -> dict:
     # false flags are counted beside it
     f1 = 2 * tp / max(2 * tp + fp + fn, 1) if tp + fn else None
     occ_objects = {o for o in truth_moving if any(vis.get((o, f), 1) < 0.9 for f in range(10 ** 4) if (o, f) in vis)}
+    why = _why(truth_moving, major, M, ti, gi, r, c, det_oid, of, tr)
+    why["occlusion_false_flags_by_evidence"] = fp_by
     return {
         "idf1": idf1, "moving_precision": precision, "moving_recall": recall,
         "occlusion_f1": f1, "occlusion_precision": tp / max(tp + fp, 1), "occlusion_recall": tp / max(tp + fn, 1),
         "occlusion_false_flags": fp, "occlusion_true_rows": tp + fn,
         "tracks": len(tids), "tracks_occluded": len({t for t, o in zip(tr["track_id"], tr["occluded"]) if o}),
         "truth_moving_objects": len(truth_moving), "truth_occluded_objects": len(occ_objects),
+        "why": why,
     }
+
+
+def _why(truth_moving, major, M, ti, gi, r, c, det_oid, of, tr) -> dict:
+    """Where the tracks' figures lose against the truth, per cause (the sweep report's "why" for a miss).
+
+    Moving recall: each missed object with its detections and how far it truly moved while detected, and whether
+    its detections are in no kept track (dropped: too short, or too still for the moving rule) or in a track whose
+    majority is another object. IDF1: the moving objects' detected boxes in no kept track, and those in a kept
+    track matched to another identity (merges and switches)."""
+    from .tracks import Config as TracksConfig
+
+    rule_m = TracksConfig().moving_min_extent_m
+    where: dict[int, set] = {}
+    for t, src, d in zip(tr["track_id"], tr["source"], tr["det_id"]):
+        if src == "detected" and det_oid[d] is not None:
+            where.setdefault(det_oid[d], set()).add(t)
+    pos: dict[int, list] = {}
+    for o, d, g in zip(of["oid"], of["detected"], of["ground_xy"]):
+        if d and o in truth_moving:
+            pos.setdefault(o, []).append(g)
+    recalled = set(major.values())
+    missed = []
+    for o in sorted(truth_moving - recalled):
+        P = np.asarray(pos.get(o, [[0.0, 0.0]]), float)
+        moved = float(np.max(np.linalg.norm(P[:, None] - P[None], axis=2)))
+        n = sum(1 for x in det_oid if x == o)
+        if o in where:
+            reason = "its detections are in tracks another object dominates"
+        elif moved < rule_m:
+            reason = f"moved {moved:.1f} m while detected, under the moving rule's {rule_m:g} m"
+        else:
+            reason = "its detections are in no kept track (fragments too short or too still)"
+        missed.append({"oid": int(o), "detections": n, "moved_m": round(moved, 2), "reason": reason})
+    total = sum(1 for x in det_oid if x in gi)
+    in_tracks = int(M[:, [gi[g] for g in gi]].sum()) if M.size else 0
+    matched = float(M[r, c].sum()) if M.size else 0.0
+    return {"missed_moving": missed, "moving_boxes": total,
+            "moving_boxes_in_no_track": total - in_tracks,
+            "moving_boxes_in_other_identity": int(in_tracks - matched)}

@@ -112,6 +112,7 @@ def collect(root: Path, seed_list: list[int]) -> dict:
                     row["misses"].append(short)
                 if v is None and ok is not True:
                     row["misses"].append(f"{short} (not measured)")
+            row["why"] = why_tracks(q.get("truth", {}).get("tracks", {}), row["misses"])
         else:
             log = root / "sweep" / "logs" / f"{name}.log"
             errs = [x for x in log.read_text().splitlines() if "Error:" in x] if log.exists() else []
@@ -129,6 +130,26 @@ def collect(root: Path, seed_list: list[int]) -> dict:
             summary.setdefault(short, {})[part] = {"median": float(np.median(vals)), "worst": worst, "n": len(vals)}
     return {"variants": rows, "summary": summary, "limits": limits,
             "lower_bound": {short: lower for _, short, lower in BARS}}
+
+
+def why_tracks(k: dict, misses: list[str]) -> dict[str, str]:
+    """One line per missed tracks bar saying where the figure was lost (``quality.tracks``'s breakdown)."""
+    w = k.get("why")
+    if not w:
+        return {}
+    out = {}
+    if "moving R" in misses and w["missed_moving"]:
+        out["moving R"] = "; ".join(f"object {x['oid']} ({x['detections']} detections, moved {x['moved_m']:g} m): "
+                                    f"{x['reason']}" for x in w["missed_moving"])
+    if "IDF1" in misses:
+        out["IDF1"] = (f"of {w['moving_boxes']} moving objects' boxes, {w['moving_boxes_in_no_track']} are in no kept "
+                       f"track and {w['moving_boxes_in_other_identity']} in a track of another identity")
+    if "occlusion F1" in misses:
+        ev = ", ".join(f"{e or 'none'} {n}" for e, n in sorted(w.get("occlusion_false_flags_by_evidence", {}).items()))
+        fn = round(k["occlusion_true_rows"] * (1 - k["occlusion_recall"]))
+        out["occlusion F1"] = (f"{k['occlusion_false_flags']} rows flagged that are not occluded ({ev or 'none'}), "
+                               f"{fn} of {k['occlusion_true_rows']} occluded rows not flagged")
+    return out
 
 
 def _fmt(v) -> str:
@@ -168,8 +189,10 @@ def write_report(rep: dict, out: Path) -> list[Path]:
     failed = [r["name"] for r in rep["variants"] if not r["built"]]
     lines.append(f"{sum(1 for r in rep['variants'] if r['built'] and not r['misses'])} of {len(rep['variants'])} "
                  "variants hold every bar." + (f" Failed to build: {', '.join(failed)}." if failed else ""))
+    why = {r["name"]: r.get("why", {}) for r in rep["variants"]}
     for name, m in missed:
         lines.append(f"- {name} misses: {', '.join(m)}")
+        lines += [f"  - {bar}: {text}" for bar, text in why.get(name, {}).items()]
     for r in rep["variants"]:
         if r.get("failed_checks"):
             lines.append(f"- {r['name']} fails the build's own check(s): {'; '.join(r['failed_checks'])}")

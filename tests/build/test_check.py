@@ -78,3 +78,27 @@ def test_track_row_outside_the_image_fails_the_check(damaged, cli):
 def test_check_of_nothing_built(tmp_path, cli):
     code, err, _ = cli("check", "tiny", "--root", tmp_path)
     assert code == 1 and "nothing is built for tiny" in err and "aatrack build tiny" in err
+
+
+def test_the_truth_breakdown_says_where_a_dropped_track_went(damaged):
+    """quality.tracks's "why": a moving track removed from tracks.parquet shows up as a missed object whose
+    detections are in no kept track, and its boxes are counted as boxes in no track."""
+    from aatrack_build import quality
+    from aatrack_core.layout import Layout
+
+    lay = Layout(damaged, "tiny")
+    before = quality.tracks(lay)
+    tr = pq.read_table(lay.tracks)
+    tid = tr.column("track_id").to_pylist()
+    gone = max(set(tid), key=tid.count)
+    keep = [t != gone for t in tid]
+    pq.write_table(tr.filter(keep), lay.tracks)
+    after = quality.tracks(lay)
+    w0, w1 = before["why"], after["why"]
+    assert before["moving_recall"] == 1.0 and not w0["missed_moving"]
+    (miss,) = w1["missed_moving"]
+    assert miss["reason"].startswith("its detections are in no kept track") and miss["detections"] >= 5
+    assert miss["moved_m"] > 2.0  # a moving object of the truth: it drove while detected
+    dropped = sum(1 for t, s in zip(tid, tr.column("source").to_pylist()) if t == gone and s == "detected")
+    assert w1["moving_boxes_in_no_track"] - w0["moving_boxes_in_no_track"] == dropped
+    assert w1["moving_boxes"] == w0["moving_boxes"]
