@@ -48,6 +48,14 @@ class Config:
     """... when the speed needed to bridge the gap is within this of the tracklets' own speeds ..."""
     stitch_speed_drop_ms: float = 4.0
     """... or below them by at most this (a chord around the ring is shorter than the path; vehicles slow down) ..."""
+    stitch_max_turn_deg: float = 90.0
+    """... the chord across the gap within this angle of each tracklet's heading (a car on a 10 m roundabout
+    turns 170 degrees in 6 s at 5 m/s: its chord lies 85 degrees off either heading). Set from that, not from
+    data; measured: IDF1 on the tune half unchanged but for seed 5006 (0.974 -> 0.977), held-out 5001 0.895 ->
+    0.908, 5007 0.949 -> 0.954, 5101 0.924 -> 0.965; the third sweep 5204 0.929 -> 0.944, 5202 0.983 -> 0.970;
+    seq0 0.939 -> 0.966 (seq1 0.977 both) ..."""
+    stitch_heading_min_speed_ms: float = 1.0
+    """... where the tracklet moves at least this fast (slower, its heading is the boxes' jitter) ..."""
     stitch_max_colour: float = 25.0
     """... and their mean colours (CIELAB) differ by less than this."""
     # Measured (generated truth): with the "could it have been hidden" veto the speed and colour limits could be
@@ -381,7 +389,10 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
         k = min(4, len(g) - 1)
         v_end = np.linalg.norm(P[-1] - P[-1 - k]) / max(f[-1] - f[-1 - k], 1) * fps if k else 0.0
         v_start = np.linalg.norm(P[k] - P[0]) / max(f[k] - f[0], 1) * fps if k else 0.0
+        d_end = P[-1] - P[-1 - k] if k else np.zeros(2)
+        d_start = P[k] - P[0] if k else np.zeros(2)
         info_.append({"f0": f[0], "f1": f[-1], "p0": P[0], "p1": P[-1], "v0": v_start, "v1": v_end,
+                      "d0": d_start, "d1": d_end,
                       "c": colour[g].mean(0), "cls": np.bincount(np.array(det["class_id"])[g]).argmax()})
     cand = []
     for a, A in enumerate(info_):
@@ -393,6 +404,8 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             dv_signed = need - 0.5 * (A["v1"] + B["v0"])
             dv = abs(dv_signed)
             dc = float(np.linalg.norm(A["c"] - B["c"]))
+            if not _forward(B["p0"] - A["p1"], A["d1"], A["v1"], cfg) or not _forward(B["p0"] - A["p1"], B["d0"], B["v0"], cfg):
+                continue
             if -cfg.stitch_speed_drop_ms <= dv_signed <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour and (
                     plausible is None or plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"]))):
                 cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + dt / cfg.stitch_max_frames, a, b))
@@ -416,6 +429,16 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             chain += groups[x]
         out.append(chain)
     return out
+
+
+def _forward(chord: np.ndarray, heading: np.ndarray, speed: float, cfg: Config) -> bool:
+    """Could a vehicle driving along ``heading`` at ``speed`` (m/s) reach the far end of ``chord``? Vehicles drive
+    forwards: the chord across a hidden stretch lies within ``stitch_max_turn_deg`` of the heading at either
+    end. Below ``stitch_heading_min_speed_ms`` the heading is the boxes' jitter and is not used."""
+    if speed < cfg.stitch_heading_min_speed_ms or not np.any(chord) or not np.any(heading):
+        return True
+    c = float(chord @ heading / (np.linalg.norm(chord) * np.linalg.norm(heading)))
+    return c >= np.cos(np.deg2rad(cfg.stitch_max_turn_deg))
 
 
 def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:

@@ -88,3 +88,22 @@ def test_a_short_glimpse_of_a_passing_car_reads_its_whole_extent():
     P = np.column_stack([fr * 1.2, np.zeros(5)])  # 6 m/s at 5 fps: 4.8 m in five detections
     extent, sp = tracks.ground_motion(fr, P, 5.0, cfg)
     assert extent > 0.7 * 4.8 and extent > cfg.moving_min_extent_m and np.percentile(sp, 75) > 0.7 * 6.0
+
+
+def test_stitching_joins_a_car_that_drove_on_not_one_that_would_have_reversed():
+    cfg = tracks.Config()
+    fps = 5.0
+    a = [(f, f * 1.0) for f in range(10)]  # 5 m/s along +x, last seen at x = 9 (frame 9)
+    on = [(f, 9.0 + (f - 9) * 1.0) for f in range(20, 30)]  # reappears 11 frames later 11 m on, same heading
+    back = [(f, 20.0 - (f - 20) * 1.0) for f in range(20, 30)]  # the same place and speed, driving towards it
+    rows = a + on + back
+    det = {"frame": [f for f, _ in rows], "class_id": [1] * len(rows)}
+    xy = np.array([[x, 0.0] for _, x in rows])
+    colour = np.zeros((len(rows), 3))
+    ga, gon, gback = list(range(10)), list(range(10, 20)), list(range(20, 30))
+    assert tracks.stitch([ga, gon], det, xy, colour, cfg, fps) == [ga + gon]
+    # speed and colour would allow the second join: only the heading rules it out
+    assert sorted(tracks.stitch([ga, gback], det, xy, colour, cfg, fps)) == [ga, gback]
+    assert tracks.stitch([ga, gback], det, xy, colour, tracks.Config(stitch_max_turn_deg=180.0), fps) == [ga + gback]
+    # a tracklet standing still has no heading to keep
+    assert tracks._forward(np.array([-1.0, 0.0]), np.array([0.01, 0.0]), 0.05, cfg)
