@@ -1,0 +1,103 @@
+"""Does each rule of the tracks stage pay on the sweeps? ``python -m bench.tracks_rules [ROOT ...]``
+
+The tracks stage runs into a scratch folder on every built sweep variant under each build folder given (default
+``build``, ``build/fresh`` and ``build/third``: the three sweeps of the README), once with the defaults and once
+with each rule of ``RULES`` switched off, on the same depth maps and poses, and each run is scored against the
+generator's truth (``quality.tracks``). Writes ``bench/out/tracks_rules.{json,md}``: median and worst of IDF1,
+moving precision and recall and occlusion F1 for the tune half (even seeds of the first two sweeps), the
+held-out half (their odd seeds) and the third sweep, and how many variants miss each bar. A rule is kept when it
+pays on the tune half; the other two columns show whether that holds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from aatrack_build import quality, tracks
+from aatrack_core import manifest as mf
+from aatrack_core.fsutil import atomic_write_text
+from aatrack_core.layout import Layout
+
+from .depth_oracle import _Scratch
+
+OUT = Path(__file__).resolve().parent / "out"
+ROOTS = ("build", "build/fresh", "build/third")
+KEYS = {"idf1": 0.95, "moving_precision": 0.95, "moving_recall": 0.95, "occlusion_f1": 0.90}
+RULES = {  # rule -> the parameters that switch it off
+    "border-cut boxes completed for the moving rule": {"unclip_max_frames": 0},
+    "moving extent 2 m (3 m before the completed boxes)": {"moving_min_extent_m": 3.0},
+    "stitching only forwards": {"stitch_max_turn_deg": 180.0},
+}
+
+
+def part(seed: int, first_roots: bool) -> str:
+    return ("tune" if seed % 2 == 0 else "held-out") if first_roots else "third"
+
+
+def score(cfg: tracks.Config, variants: list[tuple[Path, Path]], tmp: Path) -> dict[str, dict]:
+    out = {}
+    for root, man in variants:
+        m = mf.load(str(man))
+        scratch = tmp / f"{root.name}_{man.stem}"
+        scratch.mkdir(parents=True, exist_ok=True)
+        lay = _Scratch(root, man.stem, scratch, Layout(root, man.stem).depth)
+        with contextlib.redirect_stderr(io.StringIO()):
+            tracks.run(cfg, lay, m)
+        q = quality.tracks(lay)
+        out[man.stem] = {k: q[k] for k in KEYS}
+    return out
+
+
+def summary(per: dict[str, dict], parts: dict[str, str]) -> dict:
+    res = {}
+    for p in ("tune", "held-out", "third"):
+        for k, bar in KEYS.items():
+            v = [r[k] for s, r in per.items() if parts[s] == p and r[k] is not None]
+            if v:
+                res.setdefault(p, {})[k] = {"median": float(np.median(v)), "worst": float(min(v)),
+                                             "misses": int(sum(x < bar for x in v)), "n": len(v)}
+    return res
+
+
+def main(roots: list[str]) -> None:
+    roots = roots or [r for r in ROOTS if (Path(r) / "sweep" / "manifests").exists()]
+    variants, parts = [], {}
+    for i, r in enumerate(roots):
+        for man in sorted((Path(r) / "sweep" / "manifests").glob("*.toml")):
+            if (Path(r) / man.stem / "tracks.parquet").exists():
+                variants.append((Path(r), man))
+                parts[man.stem] = part(int(man.stem.split("_")[-1]), i < 2)
+    if not variants:
+        sys.exit("no built sweep variant: run `aatrack sweep 8` first")
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, off in {"defaults": {}, **RULES}.items():
+            cfg = dataclasses.replace(tracks.Config(), **off)
+            per = score(cfg, variants, Path(tmp))
+            rows[name] = {"switched": off, "per_variant": per, "summary": summary(per, parts)}
+            print(f"{name}: done", flush=True)
+    OUT.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(OUT / "tracks_rules.json", json.dumps(rows, indent=1))
+    lines = ["Median / worst (misses of the bar) per part: tune = even seeds of the first two sweeps, held-out = their "
+             "odd seeds, third = the third sweep.", "",
+             "| run | part | " + " | ".join(KEYS) + " |", "|---|---|" + "---|" * len(KEYS)]
+    for name, row in rows.items():
+        label = name if name == "defaults" else f"without: {name}"
+        for p, fig in row["summary"].items():
+            lines.append(f"| {label} | {p} | " + " | ".join(
+                f"{fig[k]['median']:.3f} / {fig[k]['worst']:.3f} ({fig[k]['misses']} of {fig[k]['n']})"
+                if k in fig else "—" for k in KEYS) + " |")
+    atomic_write_text(OUT / "tracks_rules.md", "\n".join(lines) + "\n")
+    print(f"wrote {OUT / 'tracks_rules.md'}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
