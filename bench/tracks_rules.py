@@ -1,12 +1,13 @@
 """Does each rule of the tracks stage pay on the sweeps? ``python -m bench.tracks_rules [ROOT ...]``
 
 The tracks stage runs into a scratch folder on every built sweep variant under each build folder given (default
-``build``, ``build/fresh`` and ``build/third``: the three sweeps of the README), once with the defaults and once
-with each rule of ``RULES`` switched off, on the same depth maps and poses, and each run is scored against the
-generator's truth (``quality.tracks``). Writes ``bench/out/tracks_rules.{json,md}``: median and worst of IDF1,
-moving precision and recall and occlusion F1 for the tune half (even seeds of the first two sweeps), the
-held-out half (their odd seeds) and the third sweep, and how many variants miss each bar. A rule is kept when it
-pays on the tune half; the other two columns show whether that holds.
+``build``, ``build/fresh`` and ``build/third``: the three sweeps of the README), on the same depth maps and poses:
+once with the defaults, once with each rule of ``RULES`` switched off and once with each setting of
+``ALTERNATIVES`` in place of its default. Each run is scored against the generator's truth (``quality.tracks``).
+Writes ``bench/out/tracks_rules.{json,md}``: median and worst of IDF1, moving precision and recall and occlusion
+F1 for the tune half (even seeds of the first two sweeps), the held-out half (their odd seeds) and the third
+sweep, and how many variants miss each bar. A rule is kept when it pays on the tune half; the other two columns
+show whether that holds.
 """
 
 from __future__ import annotations
@@ -35,6 +36,10 @@ RULES = {  # rule -> the parameters that switch it off
     "border-cut boxes completed for the moving rule": {"unclip_max_frames": 0},
     "moving extent 2 m (3 m before the completed boxes)": {"moving_min_extent_m": 3.0},
     "stitching only forwards": {"stitch_max_turn_deg": 180.0},
+}
+ALTERNATIVES = {  # settings tried in place of a default and not kept
+    "occluded from 8 % hidden (default 10 %, the truth's line)": {"depth_min_fraction": 0.08},
+    "occluded from 6 % hidden": {"depth_min_fraction": 0.06},
 }
 
 
@@ -79,7 +84,7 @@ def main(roots: list[str]) -> None:
         sys.exit("no built sweep variant: run `aatrack sweep 8` first")
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, off in {"defaults": {}, **RULES}.items():
+        for name, off in {"defaults": {}, **RULES, **ALTERNATIVES}.items():
             cfg = dataclasses.replace(tracks.Config(), **off)
             per = score(cfg, variants, Path(tmp))
             rows[name] = {"switched": off, "per_variant": per, "summary": summary(per, parts)}
@@ -90,7 +95,7 @@ def main(roots: list[str]) -> None:
              "odd seeds, third = the third sweep.", "",
              "| run | part | " + " | ".join(KEYS) + " |", "|---|---|" + "---|" * len(KEYS)]
     for name, row in rows.items():
-        label = name if name == "defaults" else f"without: {name}"
+        label = name if name == "defaults" else (f"instead: {name}" if name in ALTERNATIVES else f"without: {name}")
         for p, fig in row["summary"].items():
             lines.append(f"| {label} | {p} | " + " | ".join(
                 f"{fig[k]['median']:.3f} / {fig[k]['worst']:.3f} ({fig[k]['misses']} of {fig[k]['n']})"
