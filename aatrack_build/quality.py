@@ -105,6 +105,16 @@ def depth(layout: Layout, every: int = 1) -> dict:
     }
 
 
+def detection_objects(of: dict, det: dict) -> list:
+    """The truth object each detection box came from (same frame, same box), None where none did."""
+    key = {}
+    for o, f, d, b in zip(of["oid"], of["frame"], of["detected"], of["det_box"]):
+        if d:
+            key[(f, tuple(int(round(v)) for v in b))] = o
+    return [key.get((f, (int(x), int(y), int(w), int(h)))) for f, x, y, w, h in
+            zip(det["frame"], det["x"], det["y"], det["w"], det["h"])]
+
+
 def tracks(layout: Layout) -> dict:
     """Tracks against truth: IDF1, moving-object selection precision/recall, occlusion-flag F1, counts."""
     from scipy.optimize import linear_sum_assignment
@@ -114,13 +124,7 @@ def tracks(layout: Layout) -> dict:
     det = schema.read_parquet(layout.detections, "detections").to_pydict()
     tr = schema.read_parquet(layout.tracks, "tracks").to_pydict()
     moving = {o for o, mv in zip(objs["oid"], objs["moving"]) if mv}
-    # which truth object each AU-AIR box came from: same frame, same box
-    key = {}
-    for o, f, d, b in zip(of["oid"], of["frame"], of["detected"], of["det_box"]):
-        if d:
-            key[(f, tuple(int(round(v)) for v in b))] = o
-    det_oid = [key.get((f, (int(x), int(y), int(w), int(h)))) for f, x, y, w, h in
-               zip(det["frame"], det["x"], det["y"], det["w"], det["h"])]
+    det_oid = detection_objects(of, det)
     vis = {(o, f): v for o, f, v in zip(of["oid"], of["frame"], of["visible_fraction"])}
     n_det = {}
     for o in det_oid:
@@ -168,7 +172,7 @@ def tracks(layout: Layout) -> dict:
     # false flags are counted beside it
     f1 = 2 * tp / max(2 * tp + fp + fn, 1) if tp + fn else None
     occ_objects = {o for o in truth_moving if any(vis.get((o, f), 1) < 0.9 for f in range(10 ** 4) if (o, f) in vis)}
-    why = _why(truth_moving, major, M, ti, gi, r, c, det_oid, of, tr)
+    why = _why(layout, truth_moving, major, M, r, c, det_oid, of, tr)
     why["occlusion_false_flags_by_evidence"] = fp_by
     return {
         "idf1": idf1, "moving_precision": precision, "moving_recall": recall,
@@ -180,7 +184,7 @@ def tracks(layout: Layout) -> dict:
     }
 
 
-def _why(truth_moving, major, M, ti, gi, r, c, det_oid, of, tr) -> dict:
+def _why(layout: Layout, truth_moving, major, M, r, c, det_oid, of, tr) -> dict:
     """Where the tracks' figures lose against the truth, per cause (the sweep report's "why" for a miss).
 
     Moving recall: each missed object with its detections and how far it truly moved while detected, and whether
@@ -189,7 +193,10 @@ def _why(truth_moving, major, M, ti, gi, r, c, det_oid, of, tr) -> dict:
     track matched to another identity (merges and switches)."""
     from .tracks import Config as TracksConfig
 
-    rule_m = TracksConfig().moving_min_extent_m
+    rule_m = TracksConfig().moving_min_extent_m  # the build's own value when its effective config says it
+    if layout.effective_config.exists():
+        built = json.loads(layout.effective_config.read_text()).get("stages", {}).get("tracks", {})
+        rule_m = float(built.get("moving_min_extent_m", rule_m))
     where: dict[int, set] = {}
     for t, src, d in zip(tr["track_id"], tr["source"], tr["det_id"]):
         if src == "detected" and det_oid[d] is not None:
@@ -211,8 +218,8 @@ def _why(truth_moving, major, M, ti, gi, r, c, det_oid, of, tr) -> dict:
         else:
             reason = "its detections are in no kept track (fragments too short or too still)"
         missed.append({"oid": int(o), "detections": n, "moved_m": round(moved, 2), "reason": reason})
-    total = sum(1 for x in det_oid if x in gi)
-    in_tracks = int(M[:, [gi[g] for g in gi]].sum()) if M.size else 0
+    total = sum(1 for x in det_oid if x in truth_moving)
+    in_tracks = int(M.sum())
     matched = float(M[r, c].sum()) if M.size else 0.0
     return {"missed_moving": missed, "moving_boxes": total,
             "moving_boxes_in_no_track": total - in_tracks,

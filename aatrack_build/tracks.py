@@ -79,20 +79,22 @@ class Config:
     unclip_max_frames: int = 1000
     """A cut box is completed from the track's nearest box clear of the border within this many frames. The moving
     rule is the one user: the parked cars it must reject keep their apparent size for as long as a hover lasts
-    (10 frames left the tune half's parked drift at 2.4 m, unbounded 1.4 m). The path and the occlusion evidence
-    keep the plain cast: completing a turning car's box from a frame far off moved the tune half's 5104 cuboids off
-    its trees (occlusion F1 0.908 -> 0.856)."""
+    (the parked drift with 10 frames and unbounded: ``python -m bench.tracks_rules``). The path and the occlusion
+    evidence keep the plain cast: completing a turning car's box from a frame far off moved the tune half's 5104
+    cuboids off its trees (occlusion F1 0.908 -> 0.856, measured once with code not kept)."""
     min_detections: int = 5
     """Tracks with fewer detections are dropped."""
     moving_min_extent_m: float = 2.0
     """Moving-object rule: a track is moving when its ground positions span at least this many metres: more than a
     parked car's position drifts while the view moves round it. Measured as the smoothed extent of the pure parked
-    tracks (one object each, at least 5 detections): with boxes cut by the image border cast as they are, up to
-    2.4 m on the tune half (even seeds) and 2.9 m held-out, so the rule needed 3 m; with the cut boxes completed
-    (``unclipped_positions``) 1.4 m tune, 1.3 m held-out. 2 m chosen on the tune half: moving recall median /
-    worst 0.945 / 0.852 -> 0.969 / 0.889 there, held-out 0.937 / 0.769 -> 0.979 / 0.769; moving precision 1.0
-    tune, held-out worst 1.0 -> 0.833 (seed 5005: a five-detection track that mixes a parked car with a passer-by).
-    A car that moves less than this while in view (a queue at a junction) reads as parked ..."""
+    tracks (one object each, at least 5 detections): with boxes cut by the image border cast as they are it
+    reached nearly 3 m on forward flights over lots, so the rule needed 3 m; with the cut boxes completed
+    (``unclipped_positions``) it stays under 1.5 m (``python -m bench.tracks_rules`` gives both per half). 2 m
+    chosen on the tune half (even seeds), 3 m -> 2 m: moving recall median / worst 0.945 / 0.852 -> 0.969 / 0.889
+    there, held-out 0.979 / 0.833 -> 1.0 / 0.833, third sweep 0.975 / 0.692 -> 0.975 / 0.846; moving precision
+    1.0 on the tune half, held-out worst 0.833 (seed 5005: a five-detection track in the image's corner that
+    mixes a parked car with a passer-by). A car that moves less than this while in view (a queue at a junction)
+    reads as parked ..."""
     moving_min_speed_ms: float = 1.0
     """... and in a quarter of its track it moves faster than this (parked cars are distractors). Both are
     measured on the ground path smoothed over ``moving_smooth_s`` and speeds over ``moving_baseline_s`` ..."""
@@ -287,6 +289,13 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, colour: np.ndarra
     return [t["ids"] for t in tracks]
 
 
+def border_cut(boxes: np.ndarray, W: int, H: int, margin: float) -> np.ndarray:
+    """Which sides (left, top, right, bottom) of each box (x, y, w, h) the image border cuts."""
+    b = np.atleast_2d(boxes)
+    return np.column_stack([b[:, 0] <= margin, b[:, 1] <= margin, b[:, 0] + b[:, 2] >= W - margin,
+                            b[:, 1] + b[:, 3] >= H - margin])
+
+
 def unclipped_positions(groups: list[list[int]], det: dict, cams: Cameras, cfg: Config, W: int, H: int) -> np.ndarray:
     """Ground positions of the detections, those of boxes cut by the image border recast from a whole box.
 
@@ -298,8 +307,7 @@ def unclipped_positions(groups: list[list[int]], det: dict, cams: Cameras, cfg: 
     xy = det["_xy"].copy()
     fr = np.asarray(det["frame"])
     B = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
-    m = cfg.border_px
-    cut = np.column_stack([B[:, 0] <= m, B[:, 1] <= m, B[:, 0] + B[:, 2] >= W - m, B[:, 1] + B[:, 3] >= H - m])
+    cut = border_cut(B, W, H, cfg.border_px)
     for ids in groups:
         ids = np.asarray(ids)
         clear = ids[~cut[ids].any(1)]
@@ -387,10 +395,9 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
         f = fr[g]
         P = xy[g]
         k = min(4, len(g) - 1)
-        v_end = np.linalg.norm(P[-1] - P[-1 - k]) / max(f[-1] - f[-1 - k], 1) * fps if k else 0.0
-        v_start = np.linalg.norm(P[k] - P[0]) / max(f[k] - f[0], 1) * fps if k else 0.0
-        d_end = P[-1] - P[-1 - k] if k else np.zeros(2)
-        d_start = P[k] - P[0] if k else np.zeros(2)
+        d_end, d_start = P[-1] - P[-1 - k], P[k] - P[0]  # zero for a single detection (k = 0)
+        v_end = np.linalg.norm(d_end) / max(f[-1] - f[-1 - k], 1) * fps
+        v_start = np.linalg.norm(d_start) / max(f[k] - f[0], 1) * fps
         info_.append({"f0": f[0], "f1": f[-1], "p0": P[0], "p1": P[-1], "v0": v_start, "v1": v_end,
                       "d0": d_start, "d1": d_end,
                       "c": colour[g].mean(0), "cls": np.bincount(np.array(det["class_id"])[g]).argmax()})
@@ -441,13 +448,29 @@ def _forward(chord: np.ndarray, heading: np.ndarray, speed: float, cfg: Config) 
     return c >= np.cos(np.deg2rad(cfg.stitch_max_turn_deg))
 
 
+def tracklets(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: dict, cams: Cameras,
+              depth: DepthMaps) -> tuple[list[list[int]], int]:
+    """Detection ids per track after linking and stitching (``det["_xy"]`` gets each box's ground position), and
+    how many tracklets linking made."""
+    W, H = frames["width"][0], frames["height"][0]
+    _, image_dir = mf.input_paths(m, layout)
+    colour = box_colours(frames, det, image_dir)
+    groups = link(len(frames["frame"]), cams, det, cfg, colour)
+
+    def plausible(p1, p0, f1, f0, c):
+        n_vis = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
+        return n_vis <= cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1
+
+    return stitch([g for g in groups if len(g) >= 2], det, det["_xy"], colour, cfg, m.sample_rate_hz,
+                  plausible), len(groups)
+
+
 def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     frames = schema.read_parquet(layout.frames, "frames").to_pydict()
     det = schema.read_parquet(layout.detections, "detections").to_pydict()
     poses = schema.read_parquet(layout.poses, "poses").to_pydict()
     cams = Cameras(poses)
     depth = DepthMaps(layout.depth, cache_frames=4)
-    n = len(frames["frame"])
     W, H = frames["width"][0], frames["height"][0]
     if m.source.tracks:
         rows = import_annotations(Path(m.source.tracks), frames, cams, cfg)
@@ -459,16 +482,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         info(f"  imported {report['moving_tracks']} tracks ({report['occluded_tracks']} occluded at some point), "
              f"{report['rows']} rows from {m.source.tracks}")
         return layout.tracks
-    _, image_dir = mf.input_paths(m, layout)
-    colour = box_colours(frames, det, image_dir)
-    groups = link(n, cams, det, cfg, colour)
+    groups, n_before = tracklets(cfg, layout, m, frames, det, cams, depth)
     xy = det["_xy"]
-    n_before = len(groups)
-    def plausible(p1, p0, f1, f0, c):
-        n_vis = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
-        return n_vis <= cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1
-
-    groups = stitch([g for g in groups if len(g) >= 2], det, xy, colour, cfg, m.sample_rate_hz, plausible)
     xy_whole = unclipped_positions(groups, det, cams, cfg, W, H)
     boxes = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
     cls = np.array(det["class_id"])
@@ -537,8 +552,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 i = det_at[f]
                 b = boxes[i]
                 src, did = "detected", int(i)
-                m_ = cfg.border_px
-                at_border = b[0] <= m_ or b[1] <= m_ or b[0] + b[2] >= W - m_ or b[1] + b[3] >= H - m_
+                at_border = bool(border_cut(b, W, H, cfg.border_px).any())
                 if cfg.use_cut and not at_border and ratio[f] < cfg.cut_ratio * usual and (
                         not cfg.cut_needs_structure or _structure_near(depth, f, b, exp[f][1], cfg)):
                     ev.append("cut")

@@ -6,8 +6,9 @@ once with the defaults, once with each rule of ``RULES`` switched off and once w
 ``ALTERNATIVES`` in place of its default. Each run is scored against the generator's truth (``quality.tracks``).
 Writes ``bench/out/tracks_rules.{json,md}``: median and worst of IDF1, moving precision and recall and occlusion
 F1 for the tune half (even seeds of the first two sweeps), the held-out half (their odd seeds) and the third
-sweep, and how many variants miss each bar. A rule is kept when it pays on the tune half; the other two columns
-show whether that holds.
+sweep, and how many variants miss each bar; and the extent the moving rule measures for the pure parked tracks,
+with the boxes cut by the image border as they are and completed. A rule is kept when it pays on the tune half;
+the other two columns show whether that holds.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import numpy as np
 
 from aatrack_build import quality, tracks
 from aatrack_core import manifest as mf
+from aatrack_core import schema
+from aatrack_core.depth import DepthMaps
 from aatrack_core.fsutil import atomic_write_text
 from aatrack_core.layout import Layout
 
@@ -61,6 +64,35 @@ def score(cfg: tracks.Config, variants: list[tuple[Path, Path]], tmp: Path) -> d
     return out
 
 
+DRIFT = {"cut boxes as they are": 0, "completed from a whole box within 10 frames": 10,
+         "completed from the nearest whole box": tracks.Config().unclip_max_frames}
+
+
+def parked_drift(root: Path, man: Path) -> dict[str, list[float]]:
+    """The moving rule's extent (m) of every pure parked track (all its detections from one parked object, at least
+    ``min_detections``), with the border-cut boxes as they are and completed (``DRIFT``): what the rule's 2 m must
+    stay above."""
+    cfg = tracks.Config()
+    m, lay = mf.load(str(man)), Layout(root, man.stem)
+    frames = schema.read_parquet(lay.frames, "frames").to_pydict()
+    det = schema.read_parquet(lay.detections, "detections").to_pydict()
+    cams = tracks.Cameras(schema.read_parquet(lay.poses, "poses").to_pydict())
+    with contextlib.redirect_stderr(io.StringIO()):
+        groups, _ = tracks.tracklets(cfg, lay, m, frames, det, cams, DepthMaps(lay.depth, cache_frames=4))
+    objs = schema.read_parquet(lay.truth / "objects.parquet", "truth_objects").to_pydict()
+    parked = {o for o, mv in zip(objs["oid"], objs["moving"]) if not mv}
+    oid = quality.detection_objects(schema.read_parquet(lay.truth / "object_frames.parquet",
+                                                        "truth_object_frames").to_pydict(), det)
+    pure = [g for g in groups if len(g) >= cfg.min_detections and len({oid[i] for i in g}) == 1 and oid[g[0]] in parked]
+    W, H = frames["width"][0], frames["height"][0]
+    fr = np.asarray(det["frame"])
+    out = {}
+    for name, frames_ in DRIFT.items():
+        xy = tracks.unclipped_positions(pure, det, cams, dataclasses.replace(cfg, unclip_max_frames=frames_), W, H)
+        out[name] = [tracks.ground_motion(fr[g], xy[g], m.sample_rate_hz, cfg)[0] for g in pure]
+    return out
+
+
 def summary(per: dict[str, dict], parts: dict[str, str]) -> dict:
     res = {}
     for p in ("tune", "held-out", "third"):
@@ -89,8 +121,12 @@ def main(roots: list[str]) -> None:
             per = score(cfg, variants, Path(tmp))
             rows[name] = {"switched": off, "per_variant": per, "summary": summary(per, parts)}
             print(f"{name}: done", flush=True)
+    drift = {p: {name: [] for name in DRIFT} for p in ("tune", "held-out", "third")}
+    for root, man in variants:
+        for name, ext in parked_drift(root, man).items():
+            drift[parts[man.stem]][name] += ext
     OUT.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(OUT / "tracks_rules.json", json.dumps(rows, indent=1))
+    atomic_write_text(OUT / "tracks_rules.json", json.dumps({"runs": rows, "parked_drift_m": drift}, indent=1))
     lines = ["Median / worst (misses of the bar) per part: tune = even seeds of the first two sweeps, held-out = their "
              "odd seeds, third = the third sweep.", "",
              "| run | part | " + " | ".join(KEYS) + " |", "|---|---|" + "---|" * len(KEYS)]
@@ -100,6 +136,14 @@ def main(roots: list[str]) -> None:
             lines.append(f"| {label} | {p} | " + " | ".join(
                 f"{fig[k]['median']:.3f} / {fig[k]['worst']:.3f} ({fig[k]['misses']} of {fig[k]['n']})"
                 if k in fig else "—" for k in KEYS) + " |")
+    lines += ["", "The moving rule's extent (m) of the pure parked tracks (one parked object each, at least 5 detections): "
+              "median / 99th percentile / largest.", "", "| boxes cut by the border | part | tracks | extent m |",
+              "|---|---|---|---|"]
+    for p, per in drift.items():
+        for name, v in per.items():
+            if v:
+                lines.append(f"| {name} | {p} | {len(v)} | {np.median(v):.2f} / {np.percentile(v, 99):.2f} / "
+                             f"{max(v):.2f} |")
     atomic_write_text(OUT / "tracks_rules.md", "\n".join(lines) + "\n")
     print(f"wrote {OUT / 'tracks_rules.md'}")
 
