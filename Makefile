@@ -26,9 +26,14 @@ dataset: venv
 sweep: venv
 	$(VENV)/bin/aatrack sweep 8
 
-## The test suite (what CI runs).
-test: venv
+## The test suite (what CI runs). The toolkits' loaders that read the exports live in their own venv.
+test: venv .venv-toolkits/.installed
 	$(PY) -m pytest -q tests
+
+.venv-toolkits/.installed: requirements-toolkits.txt
+	test -x .venv-toolkits/bin/python || $(PYTHON) -m venv .venv-toolkits
+	.venv-toolkits/bin/python -m pip install --quiet -r requirements-toolkits.txt
+	touch $@
 
 ## Benchmarks: writes bench/out/results.json and bench/out/results.md.
 ## The OpenCV peers (CSRT, KCF) need opencv-contrib, whose cv2 clashes with the headless build: own venv.
@@ -41,4 +46,4 @@ bench: venv .venv-peers/.installed
 	touch $@
 
 clean:
-	rm -rf build bench/out .venv-peers
+	rm -rf build bench/out .venv-peers .venv-toolkits

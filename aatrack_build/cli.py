@@ -286,6 +286,28 @@ def viz(seqs: SeqArg,
             out.print(f"wrote {p}")
 
 
+@app.command(epilog="Example: aatrack export seq0 --format got10k   |   aatrack export seq0 seq1 --format mot --out exports/mot")
+def export(seqs: SeqArg,
+           fmt: Annotated[str, typer.Option("--format", help="got10k, lasot, mot or vot.")],
+           out_dir: Annotated[Optional[Path], typer.Option("--out", help="Export folder (default: <build>/export/<format>).")] = None,
+           copy: Annotated[bool, typer.Option(help="Copy the frames instead of hard-linking them.")] = False,
+           root: RootOpt = None):
+    """Write built sequences in a tracker toolkit's layout (one folder per tracked object for GOT-10k, LaSOT and
+    VOT; MOTChallenge's gt.txt with visibility), with camera poses, intrinsics, ground plane and depth maps beside
+    them (docs/export.md)."""
+    from . import export as ex
+    from .pipeline import DEFAULT_BUILD_ROOT
+    from aatrack_core.layout import Layout
+
+    if fmt not in ex.FORMATS:
+        raise ConfigError(f"--format must be one of {', '.join(ex.FORMATS)}, not {fmt!r}")
+    r = _root(root) or DEFAULT_BUILD_ROOT
+    dest = out_dir or r / "export" / fmt
+    for m in _manifests(seqs):
+        for p in ex.export(m, Layout(r, m.name), fmt, dest, copy=copy):
+            out.print(f"wrote {p}")
+
+
 @app.command("manifests", epilog="Example: aatrack manifests")
 def list_manifests():
     """List the sequence manifests in data_manifests/."""

@@ -172,7 +172,7 @@ def import_annotations(path: Path, frames: dict, cams: "Cameras", cfg: Config) -
                              record="header")
         raw = list(reader)
     rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
-                            "ground_xy", "class_id")}
+                            "visible_fraction", "ground_xy", "class_id")}
     seen: dict[tuple[int, int], int] = {}
     for n, r in enumerate(raw, start=2):  # line numbers as an editor shows them
         def num(k, cast=float):
@@ -208,7 +208,7 @@ def import_annotations(path: Path, frames: dict, cams: "Cameras", cfg: Config) -
         x0, y0 = max(x, 0.0), max(y, 0.0)
         for k, v in (("track_id", t), ("frame", f), ("x", x0), ("y", y0), ("w", min(w, W - x0)), ("h", min(h, H - y0)),
                      ("source", "manual"), ("det_id", -1), ("occluded", occluded),
-                     ("evidence", "manual" if occluded else ""), ("ground_xy", xy),
+                     ("evidence", "manual" if occluded else ""), ("visible_fraction", np.nan), ("ground_xy", xy),
                      ("class_id", num("class_id", int) if r.get("class_id") not in (None, "") else 1)):
             rows[k].append(v)
     if not rows["frame"]:
@@ -488,7 +488,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     boxes = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
     cls = np.array(det["class_id"])
     rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
-                            "ground_xy", "class_id")}
+                            "visible_fraction", "ground_xy", "class_id")}
     stationary, kept = [], 0
     per_frame_rows: dict[int, list[int]] = {}
     for ids in progress(groups, "linking tracks"):
@@ -563,6 +563,11 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                     ev.append("gap")
             if hidden[k] >= cfg.depth_min_fraction:
                 ev.append("depth")
+            seen = 1.0 - (hidden[k] if np.isfinite(hidden[k]) else 0.0)
+            if src == "detected" and f in ratio:
+                seen = min(seen, ratio[f] / max(usual, 1e-6))  # a box cut short by an occluder
+            elif "gap" in ev:
+                seen = 0.0  # detectable and not detected: hidden
             if b[2] <= 0.5 or b[3] <= 0.5:
                 continue
             rows["track_id"].append(tid)
@@ -572,6 +577,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             rows["det_id"].append(did)
             rows["evidence"].append("+".join(ev))
             rows["occluded"].append(bool(ev))
+            rows["visible_fraction"].append(float(np.clip(seen, 0.0, 1.0)))
             rows["ground_xy"].append(path[k])
             rows["class_id"].append(c)
             per_frame_rows.setdefault(f, []).append(len(rows["frame"]) - 1)
