@@ -131,24 +131,20 @@ def tracks(layout: Layout) -> dict:
         if o is not None:
             n_det[o] = n_det.get(o, 0) + 1
     truth_moving = {o for o in moving if n_det.get(o, 0) >= 5}
-    # IDF1 over detected boxes of moving objects
+    # detected boxes of the moving objects per track (the moving selection and the why of the misses)
     tids = sorted(set(tr["track_id"]))
     gt = sorted(truth_moving)
     M = np.zeros((len(tids), len(gt)))
     ti = {t: i for i, t in enumerate(tids)}
     gi = {g: i for i, g in enumerate(gt)}
-    pred_n = np.zeros(len(tids))
     for t, src, d in zip(tr["track_id"], tr["source"], tr["det_id"]):
         if src != "detected":
             continue
-        pred_n[ti[t]] += 1
         o = det_oid[d]
         if o in gi:
             M[ti[t], gi[o]] += 1
-    gt_n = np.array([sum(1 for o in det_oid if o == g) for g in gt], float)
     r, c = linear_sum_assignment(-M) if M.size else ([], [])
-    idtp = float(M[r, c].sum()) if M.size else 0.0
-    idf1 = 2 * idtp / max(pred_n.sum() + gt_n.sum(), 1)
+    ident = identity_metrics(tr, det, det_oid, gi)
     # moving selection: each track's majority object
     major = {t: (gt[int(np.argmax(M[ti[t]]))] if M[ti[t]].sum() else None) for t in tids}
     sel_tp = len({o for o in major.values() if o in truth_moving})
@@ -175,13 +171,48 @@ def tracks(layout: Layout) -> dict:
     why = _why(layout, truth_moving, major, M, r, c, det_oid, of, tr)
     why["occlusion_false_flags_by_evidence"] = fp_by
     return {
-        "idf1": idf1, "moving_precision": precision, "moving_recall": recall,
+        "idf1": ident["idf1"], "hota": ident["hota"], "moving_precision": precision, "moving_recall": recall,
         "occlusion_f1": f1, "occlusion_precision": tp / max(tp + fp, 1), "occlusion_recall": tp / max(tp + fn, 1),
         "occlusion_false_flags": fp, "occlusion_true_rows": tp + fn,
         "tracks": len(tids), "tracks_occluded": len({t for t, o in zip(tr["track_id"], tr["occluded"]) if o}),
         "truth_moving_objects": len(truth_moving), "truth_occluded_objects": len(occ_objects),
         "why": why,
     }
+
+
+def identity_metrics(tr: dict, det: dict, det_oid: list, gt_index: dict) -> dict:
+    """IDF1 and HOTA by TrackEval over the detected boxes of the truth's moving objects (``gt_index``: object ->
+    0-based id) against the tracks' detected rows; similarity is the boxes' IoU (a detected row's box is its
+    detection's, so a track's own object overlaps it by 1)."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):  # TrackEval announces the dataset readers it could not import
+        from trackeval.datasets._base_dataset import _BaseDataset
+        from trackeval.metrics import HOTA, Identity
+    frames = sorted(set(det["frame"]) | set(tr["frame"]))
+    fi = {f: k for k, f in enumerate(frames)}
+    g_ids, g_box = [[] for _ in frames], [[] for _ in frames]
+    for i, o in enumerate(det_oid):
+        if o in gt_index:
+            k = fi[det["frame"][i]]
+            g_ids[k].append(gt_index[o])
+            g_box[k].append([det["x"][i], det["y"][i], det["w"][i], det["h"][i]])
+    tids = {t: k for k, t in enumerate(sorted(set(tr["track_id"])))}
+    t_ids, t_box = [[] for _ in frames], [[] for _ in frames]
+    for t, f, src, x, y, w, h in zip(tr["track_id"], tr["frame"], tr["source"], tr["x"], tr["y"], tr["w"], tr["h"]):
+        if src == "detected":
+            t_ids[fi[f]].append(tids[t])
+            t_box[fi[f]].append([x, y, w, h])
+    sim = [_BaseDataset._calculate_box_ious(np.array(a, float).reshape(-1, 4), np.array(b, float).reshape(-1, 4))
+           for a, b in zip(g_box, t_box)]
+    data = {"num_timesteps": len(frames), "num_gt_ids": len(gt_index), "num_tracker_ids": len(tids),
+            "num_gt_dets": sum(map(len, g_ids)), "num_tracker_dets": sum(map(len, t_ids)),
+            "gt_ids": [np.array(a, int) for a in g_ids], "tracker_ids": [np.array(a, int) for a in t_ids],
+            "similarity_scores": sim}
+    idf1 = Identity({"PRINT_CONFIG": False}).eval_sequence(data)["IDF1"]
+    hota = HOTA().eval_sequence(data)["HOTA"]
+    return {"idf1": float(idf1), "hota": float(np.mean(hota))}
 
 
 def _why(layout: Layout, truth_moving, major, M, r, c, det_oid, of, tr) -> dict:

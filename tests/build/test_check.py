@@ -102,3 +102,19 @@ def test_the_truth_breakdown_says_where_a_dropped_track_went(damaged):
     dropped = sum(1 for t, s in zip(tid, tr.column("source").to_pylist()) if t == gone and s == "detected")
     assert w1["moving_boxes_in_no_track"] - w0["moving_boxes_in_no_track"] == dropped
     assert w1["moving_boxes"] == w0["moving_boxes"]
+
+
+def test_identity_metrics_are_trackeval_s_on_a_split_track():
+    """One object seen in ten frames, its track split in two halves: IDF1 = 2 * 5 / (10 + 10) = 0.5; every box
+    detected and every association right half the time: HOTA = sqrt(DetA 1 * AssA 0.5)."""
+    from aatrack_build.quality import identity_metrics
+
+    det = {"frame": list(range(10)), "x": [10.0 * f for f in range(10)], "y": [5.0] * 10, "w": [20.0] * 10,
+           "h": [10.0] * 10}
+    tr = {"track_id": [0] * 5 + [1] * 5, "frame": list(range(10)), "source": ["detected"] * 10,
+          "x": det["x"], "y": det["y"], "w": det["w"], "h": det["h"]}
+    m = identity_metrics(tr, det, [7] * 10, {7: 0})
+    assert m["idf1"] == pytest.approx(0.5)
+    assert m["hota"] == pytest.approx(0.5 ** 0.5)
+    whole = dict(tr, track_id=[0] * 10)
+    assert identity_metrics(whole, det, [7] * 10, {7: 0}) == pytest.approx({"idf1": 1.0, "hota": 1.0})
