@@ -20,6 +20,7 @@ from .appearance import APPEARANCE
 from .evaluate import clip_box, curves, f_max, start_index, vot_lt
 from .filters import VARIANTS, PF3DParams
 from .sequence import Sequence
+from .sot import SotSequence, layout_of
 
 PAPER = {  # f_final (std), sequence 0 / sequence 1 (ATOM, DiMP)
     "original": {"ATOM": ((0.625, 0.233), (0.577, 0.232)), "DiMP": ((0.593, 0.239), (0.579, 0.239))},
@@ -49,10 +50,14 @@ class RunConfig:
 _SEQ: dict = {}
 
 
-def _sequence(name: str, root: str, ground_truth: str = "auto") -> Sequence:
+def _sequence(name: str, root: str, ground_truth: str = "auto"):
+    """A built sequence by manifest name or path, or a public single-object sequence's folder (``sot``)."""
     key = (name, root, ground_truth)
     if key not in _SEQ:
-        _SEQ[key] = Sequence(mf.load(name), Path(root), ground_truth)
+        if layout_of(Path(name)) is not None:
+            _SEQ[key] = SotSequence(name)
+        else:
+            _SEQ[key] = Sequence(mf.load(name), Path(root), ground_truth)
     return _SEQ[key]
 
 
@@ -98,14 +103,24 @@ def _job(args):
     seq = _sequence(name, root, gt)
     r = track_object(seq, tid, variant, appearance, seed, params=params)
     return (name, tid, variant, appearance, seed, f_max(r["gt"], r["present"], r["pred"], r["conf"]),
-            r["gt"], r["present"], r["pred"], r["conf"])
+            r["gt"], r["present"], r["pred"], r["conf"], tuple(seq.size))
+
+
+def _vot_sequences(rows: list) -> list[dict]:
+    """Result rows as VOT sequences: one per (sequence, object), its runs beside each other, G_t empty where the
+    object is occluded."""
+    seqs: dict = {}
+    for r in rows:
+        o = seqs.setdefault((r[0], r[1]), {"gt": np.where(r[7][:, None], r[6], np.nan), "size": r[10], "runs": []})
+        o["runs"].append((r[8], r[9]))
+    return list(seqs.values())
 
 
 def _summary(rows: list, runs: int) -> dict:
     """f_final (mean, std over objects and runs), VOT long-term F and the mean F(τ) of result rows."""
     fm = [r[5] for r in rows]
     objs = [(r[6], r[7], r[8], r[9]) for r in rows]
-    vot = vot_lt(objs) if objs else {}
+    vot = vot_lt(_vot_sequences(rows)) if objs else {}
     grid = np.linspace(0, 1.2, 61)
     fcurve = np.mean([curves(*o, grid)[2] for o in objs], axis=0).tolist() if objs else []
     return {"f_final": float(np.mean(fm)) if fm else float("nan"), "std": float(np.std(fm)) if fm else float("nan"),
@@ -125,6 +140,8 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
     label, scored = {}, {}
     for name in names:
         seq = _sequence(name, str(root), cfg.ground_truth)
+        if isinstance(seq, SotSequence) and "3d" in cfg.variants:
+            raise ConfigError(f"{name}: a single-object sequence has no 3D context: run --variant original or 2d")
         label[name] = seq.manifest.name
         scored[seq.manifest.name] = seq.ground_truth
         for tid in seq.objects():
@@ -179,7 +196,8 @@ def write_tables(table: dict, out: Path) -> None:
         lines.append(f"| {name} | {res[n][variants[0]][apps[0]]['objects']} | " + " | ".join(cells) + " |")
     against = sorted(set(table.get("scored_against", {}).values()))
     lines += ["", "f_final (std over objects and runs), paper protocol (SPEC §6); scored against "
-              + (" and ".join(f"the {g}" if g == "tracks" else "the generator's truth" for g in against) or "the tracks")
+              + (" and ".join({"tracks": "the built tracks", "truth": "the generator's truth"}.get(g, f"the {g}")
+                              for g in against) or "the tracks")
               + "."]
     if "3d" in variants and "original" in variants:
         for a in apps:
