@@ -188,11 +188,13 @@ def check(seqs: SeqArg,
 
 
 @app.command(epilog="Example: aatrack track all   |   aatrack track sweep --runs 2   |   "
-                     "aatrack track seq1 --object 3 --variant 3d --video out.mp4")
+                     "aatrack track seq1 --object 3 --variant 3d --video out.mp4   |   "
+                     "aatrack track data/uav123/boat1 --variant original")
 def track(
     seqs: Annotated[list[str], typer.Argument(help="Built sequences (names or manifest paths); 'all' for every built "
                                                    "sequence of data_manifests/, 'sweep' for every built variant of "
-                                                   "the last sweep.")],
+                                                   "the last sweep; or folders of GOT-10k, LaSOT, OTB/UAV123 or VOT "
+                                                   "single-object sequences (original and 2d variants).")],
     object_id: Annotated[Optional[int], typer.Option("--object", help="Track one object: its track_id, or its truth object id when scored against the truth.")] = None,
     variant: Annotated[Optional[str], typer.Option(help="original, 2d or 3d (default: all three).")] = None,
     appearance: Annotated[Optional[str], typer.Option(help="Appearance model (default: all).")] = None,
@@ -215,8 +217,11 @@ def track(
 
     from .pipeline import DEFAULT_BUILD_ROOT
 
+    from aatrack_track.sot import layout_of
+
     r = _root(root) or DEFAULT_BUILD_ROOT
-    variants = (variant,) if variant else tuple(VARIANTS)
+    sot = any(layout_of(Path(s)) for s in seqs)  # public single-object sequences: no 3D context
+    variants = (variant,) if variant else tuple(v for v in VARIANTS if not (sot and v == "3d"))
     apps = (appearance,) if appearance else tuple(APPEARANCE)
     for v in variants:
         if v not in VARIANTS:

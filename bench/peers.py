@@ -2,7 +2,7 @@
 
 Runs in its own environment (.venv-peers, made by `make bench`): opencv-contrib's `cv2` and
 opencv-python-headless's `cv2` cannot live in one environment, and the project keeps the headless
-build (it needs no contrib module). Usage: .venv-peers/bin/python bench/peers.py SEQ [SEQ ...]
+build (it needs no contrib module). Usage: .venv-peers/bin/python bench/peers.py SEQ [SEQ ...] (built sequences or single-object folders)
 prints one JSON line.
 """
 
@@ -22,30 +22,43 @@ sys.path.insert(0, str(ROOT))
 from aatrack_track.evaluate import clip_box, f_max, start_index  # noqa: E402  (numpy only)
 
 
+def _objects(name: str):
+    """(frame reader, image size, [(frames, boxes, occluded), ...]) of a built sequence or a single-object folder."""
+    from aatrack_track.sot import SotSequence, layout_of  # noqa: E402  (cv2 and numpy only)
+
+    if layout_of(Path(name)) is not None:
+        s = SotSequence(name)
+        o = s.object(0)
+        return s.image, s.size, [(list(o["frames"]), o["boxes"], o["occluded"])]
+    d = ROOT / "build" / name
+    tr = pq.read_table(d / "tracks.parquet").to_pydict()
+    ft = pq.read_table(d / "frames.parquet").to_pydict()
+    images = d / "source" / "images"
+    objs = []
+    for tid in sorted(set(tr["track_id"])):
+        idx = [i for i, t in enumerate(tr["track_id"]) if t == tid]
+        objs.append(([tr["frame"][i] for i in idx], np.array([[tr[k][i] for k in ("x", "y", "w", "h")] for i in idx], float),
+                     np.array([tr["occluded"][i] for i in idx])))
+    return (lambda f: cv2.imread(str(images / ft["image_name"][f]))), (ft["width"][0], ft["height"][0]), objs
+
+
 def main(seqs: list[str]) -> dict:
     out = {}
     for name in seqs:
-        d = ROOT / "build" / name
-        tr = pq.read_table(d / "tracks.parquet").to_pydict()
-        ft = pq.read_table(d / "frames.parquet").to_pydict()
-        frames, size = ft["image_name"], (ft["width"][0], ft["height"][0])
-        images = d / "source" / "images"
+        read, size, objs = _objects(name)
         cache: dict[int, np.ndarray] = {}
         for peer, make in (("csrt", cv2.TrackerCSRT_create), ("kcf", cv2.TrackerKCF_create)):
             fms, steps, secs = [], 0, 0.0
-            for tid in sorted(set(tr["track_id"])):
-                idx = [i for i, t in enumerate(tr["track_id"]) if t == tid]
-                if len(idx) < 10:
+            for frames, boxes, occluded in objs:
+                if len(frames) < 10:
                     continue
-                boxes = np.array([[tr[k][i] for k in ("x", "y", "w", "h")] for i in idx], float)
-                occluded = np.array([tr["occluded"][i] for i in idx])
                 k0 = start_index({"boxes": boxes, "occluded": occluded}, size)  # where `aatrack track` starts too
-                fr, boxes, present = [tr["frame"][i] for i in idx][k0:], boxes[k0:], ~occluded[k0:]
+                fr, bx, present = frames[k0:], boxes[k0:], ~occluded[k0:]
                 for f in fr:
                     if f not in cache:
-                        cache[f] = cv2.imread(str(images / frames[f]))
+                        cache[f] = read(f)
                 t = make()
-                t.init(cache[fr[0]], tuple(int(v) for v in boxes[0]))
+                t.init(cache[fr[0]], tuple(int(v) for v in bx[0]))
                 pred, conf = [], []
                 for f in fr[1:]:
                     t0 = time.perf_counter()
@@ -54,9 +67,10 @@ def main(seqs: list[str]) -> dict:
                     steps += 1
                     pred.append(clip_box(b, size) if ok else (0, 0, 0, 0))  # clipped, as `aatrack track` does
                     conf.append(1.0 if ok else 0.0)
-                fms.append(f_max(boxes[1:], present[1:], np.array(pred, float), np.array(conf)))
-            out[f"{name}_{peer}"] = {"f_final": round(float(np.mean(fms)), 4), "std": round(float(np.std(fms)), 4),
-                                     "objects": len(fms), "steps_per_s_decode_excluded": round(steps / max(secs, 1e-9), 1)}
+                fms.append(f_max(bx[1:], present[1:], np.array(pred, float), np.array(conf)))
+            out[f"{Path(name).name}_{peer}"] = {"f_final": round(float(np.mean(fms)), 4),
+                                                "std": round(float(np.std(fms)), 4), "objects": len(fms),
+                                                "steps_per_s_decode_excluded": round(steps / max(secs, 1e-9), 1)}
     return out
 
 
