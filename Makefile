@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv dataset test bench sweep clean
+.PHONY: venv dataset test bench sweep clean ray
 
 venv: $(STAMP)
 
@@ -27,9 +27,17 @@ dataset: venv
 sweep: venv
 	$(VENV)/bin/aatrack sweep 8
 
-## The test suite (what CI runs). The toolkits' loaders that read the exports live in their own venv.
-test: venv .venv-toolkits/.installed
+## The test suite (what CI runs). The toolkits' loaders that read the exports live in their own venv; the
+## cluster test needs Ray (`make ray`).
+test: venv ray .venv-toolkits/.installed
 	$(PY) -m pytest -q tests
+
+## Ray into .venv, for `--ray` (a cluster build or tracker run); `make dataset` does not need it.
+ray: $(VENV)/.ray-installed
+
+$(VENV)/.ray-installed: requirements-ray.txt $(STAMP)
+	$(PY) -m pip install --quiet -r requirements-ray.txt
+	touch $@
 
 .venv-toolkits/.installed: requirements-toolkits.txt
 	test -x .venv-toolkits/bin/python || $(PYTHON) -m venv .venv-toolkits

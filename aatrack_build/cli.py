@@ -23,6 +23,9 @@ app = typer.Typer(
 )
 
 RootOpt = Annotated[Optional[Path], typer.Option("--root", help="Build folder (default: ./build, or $AATRACK_BUILD).")]
+RayOpt = Annotated[Optional[str], typer.Option(
+    "--ray", help="Run on a Ray cluster: its address (host:port, or 'auto' for RAY_ADDRESS / the cluster on this "
+                  "machine); 'local' or '' starts Ray on this machine. Needs `make ray`.")]
 SeqArg = Annotated[list[str], typer.Argument(help="Sequence names from data_manifests/ (or manifest paths); 'all' for every non-template manifest.")]
 
 
@@ -45,25 +48,33 @@ def _pipeline(m: mf.Manifest, root):
     return Pipeline(m, _root(root))
 
 
-@app.command(epilog="Example: aatrack build seq0 seq1   |   aatrack build tiny --until ingest --force ingest")
+@app.command(epilog="Example: aatrack build seq0 seq1   |   aatrack build tiny --until ingest --force ingest   |   "
+                     "aatrack build seq0 seq1 --ray 127.0.0.1:6379")
 def build(
     seqs: SeqArg,
     until: Annotated[Optional[str], typer.Option(help="Last stage to run (default: every available stage).")] = None,
     force: Annotated[Optional[str], typer.Option(help="Rerun this stage and everything downstream of it.")] = None,
     jobs: Annotated[int, typer.Option(help="Build this many sequences at once, each in its own process (mapping is mostly single-threaded, so 2 fill 2 cores).")] = 1,
+    ray: RayOpt = None,
     root: RootOpt = None,
 ):
     """Run every stage that is missing or stale (skips fresh ones)."""
     ms = _manifests(seqs)
-    failed = build_many(ms, until, force, jobs, root, keep_going=len(ms) > 1)
+    failed = build_many(ms, until, force, jobs, root, keep_going=len(ms) > 1, ray=ray)
     if failed:
         raise StageError(f"build failed for {', '.join(failed)}; its error is printed above")
 
 
 def build_many(ms: list[mf.Manifest], until, force, jobs: int, root, keep_going: bool = True,
-               log_dir: Optional[Path] = None) -> list[str]:
-    """Build every sequence (``jobs`` at a time, each in its own process when more than one); returns the ones
-    that failed. ``log_dir``: each sequence's log goes to ``log_dir/<name>.log`` instead of the terminal."""
+               log_dir: Optional[Path] = None, ray: Optional[str] = None) -> list[str]:
+    """Build every sequence (``jobs`` at a time, each in its own process when more than one; or every stage a
+    task on the Ray cluster at ``ray``); returns the ones that failed. ``log_dir``: each sequence's log goes to
+    ``log_dir/<name>.log`` instead of the terminal (not with Ray: the workers' lines come to the terminal)."""
+    if ray is not None:
+        from . import cluster
+        from .pipeline import DEFAULT_BUILD_ROOT
+
+        return cluster.build(ms, until, force, _root(root) or DEFAULT_BUILD_ROOT, ray, keep_going)
     if jobs > 1 and len(ms) > 1 or log_dir is not None:
         return _build_parallel(ms, until, force, jobs, root, log_dir)
     failed = []
@@ -120,6 +131,7 @@ def sweep(
     width: Annotated[int, typer.Option(help="Frame width in pixels.")] = 640,
     height: Annotated[int, typer.Option(help="Frame height in pixels.")] = 360,
     jobs: Annotated[int, typer.Option(help="Variants built at once, each in its own process.")] = 2,
+    ray: RayOpt = None,
     root: RootOpt = None,
 ):
     """Build N randomized generated variants (scene family, flight, altitude, pitch, field of view, densities),
@@ -129,7 +141,7 @@ def sweep(
     from .pipeline import DEFAULT_BUILD_ROOT
 
     r = _root(root) or DEFAULT_BUILD_ROOT
-    for p in sw.run(n, first_seed, frames, width, height, jobs, r):
+    for p in sw.run(n, first_seed, frames, width, height, jobs, r, ray=ray):
         out.print(f"wrote {p}")
 
 
@@ -207,6 +219,7 @@ def track(
                                                                     "(repeatable), e.g. redetect_windows=0.")] = None,
     out_dir: Annotated[Optional[Path], typer.Option("--out", help="Results folder (default: <root>/results, "
                                                                      "<root>/sweep/results for 'sweep').")] = None,
+    ray: RayOpt = None,
     root: RootOpt = None,
 ):
     """Run tracker variants on built sequences and write the results table (Markdown, CSV, JSON, plots): one row
@@ -270,7 +283,7 @@ def track(
         return
     out_dir = out_dir or r / "results"
     run_all(names, r, RunConfig(runs=runs, variants=variants, appearance=apps, ground_truth=ground_truth,
-                                params=tuple(params)), out_dir=out_dir)
+                                params=tuple(params)), out_dir=out_dir, ray=ray)
     out.print((out_dir / "results.md").read_text())
     out.print(f"wrote {out_dir}/results.md, results.csv, results.json, f_curves.png, f_final.png")
 

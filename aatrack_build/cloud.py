@@ -71,7 +71,9 @@ def fit_plane(xyz: np.ndarray, threshold: float, iterations: int, seed: int) -> 
 
     o3d.utility.random.seed(seed)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-    plane, inl = pc.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=iterations)
+    # probability 1: every iteration runs. Open3D's early stop depends on its threads' timing: with it, one cloud
+    # stage of tiny in six (fresh processes, same inputs) gave another plane, and a rebuild other bytes
+    plane, inl = pc.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=iterations, probability=1.0)
     mask = np.zeros(len(xyz), bool)
     mask[np.asarray(inl, int)] = True
     # refine on the inliers by least squares

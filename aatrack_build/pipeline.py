@@ -69,6 +69,7 @@ class Pipeline:
         self.layout = Layout(Path(root) if root else DEFAULT_BUILD_ROOT, manifest.name)
         self.cache = HashCache(self.layout.hash_cache)
         self._modules: dict[str, object] = {}
+        self._fresh_cache: dict[str, bool] = {}
 
     # ------------------------------------------------------------------ graph
     def stages(self) -> list[StageDef]:
@@ -206,11 +207,18 @@ class Pipeline:
         self.cache.save()
         return out
 
-    _fresh_cache: dict[str, bool] = {}
-
     # -------------------------------------------------------------------- run
     def run(self, until: str | None = None, force: str | None = None) -> list[State]:
         """Run every stage up to ``until`` that is not fresh; ``force`` reruns one stage and all downstream."""
+        plan, forced = self.plan(until, force)
+        self._fresh_cache = {}
+        results = [self.step(name, name in forced) for name in plan]
+        self.cache.save()
+        return results
+
+    def plan(self, until: str | None = None, force: str | None = None) -> tuple[list[str], set[str]]:
+        """The stages a build up to ``until`` visits, in run order, and those ``force`` reruns; checks the names,
+        the template flag and every stage's config first (a typo stops the build before hours of work)."""
         names = [s.name for s in self.stages()]
         if until is not None and until not in names:
             raise ConfigError(f"unknown stage '{until}' for {self.manifest.name} (stages: {', '.join(names)})")
@@ -221,30 +229,26 @@ class Pipeline:
         if until is None:
             avail = [n for n in names if implemented(STAGES[n])]
             until = avail[-1]
-        plan = self.upstream(until)
-        for name in names:  # a typo in any stage's config stops the build before hours of work, not after
+        for name in names:
             if implemented(STAGES[name]):
                 self.config(name)
-        forced = set(self.downstream(force)) if force else set()
-        self._fresh_cache = {}
-        results = []
+        plan = self.upstream(until)
         for name in plan:
             if not implemented(STAGES[name]):
                 raise StageError(f"stage '{name}' is not implemented in this version; build up to an earlier stage")
-            stt = self.state(name)
-            if name in forced:
-                stt = State(name, "stale", "forced")
-            if stt.status == "fresh":
-                info(f"[green]✓[/] {self.manifest.name}:{name} fresh, skipped")
-                results.append(State(name, "skipped", stt.reason))
-                self._fresh_cache[name] = True
-                continue
-            info(f"[bold]▶[/] {self.manifest.name}:{name} ({stt.status}: {stt.reason})")
-            self._run_stage(name)
+        return plan, set(self.downstream(force)) if force else set()
+
+    def step(self, name: str, forced: bool = False) -> State:
+        """Run one stage unless it is fresh (its upstream must be built): 'skipped' or 'built'."""
+        stt = State(name, "stale", "forced") if forced else self.state(name)
+        if stt.status == "fresh":
+            info(f"[green]✓[/] {self.manifest.name}:{name} fresh, skipped")
             self._fresh_cache[name] = True
-            results.append(State(name, "built", "ok"))
-        self.cache.save()
-        return results
+            return State(name, "skipped", stt.reason)
+        info(f"[bold]▶[/] {self.manifest.name}:{name} ({stt.status}: {stt.reason})")
+        self._run_stage(name)
+        self._fresh_cache[name] = True
+        return State(name, "built", "ok")
 
     def run_only(self, name: str) -> None:
         """Run one stage on the artifacts as they are, building nothing upstream (``aatrack check``)."""

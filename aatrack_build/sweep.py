@@ -239,8 +239,10 @@ def _plot(rep: dict, path: Path) -> None:
     cv2.imwrite(str(path), img)
 
 
-def run(n: int, first_seed: int, frames: int, width: int, height: int, jobs: int, root: Path) -> list[Path]:
-    """Build, check and report ``n`` random variants under ``root`` (every variant in ``root/sweep_<seed>``)."""
+def run(n: int, first_seed: int, frames: int, width: int, height: int, jobs: int, root: Path,
+        ray: str | None = None) -> list[Path]:
+    """Build, check and report ``n`` random variants under ``root`` (every variant in ``root/sweep_<seed>``; with
+    ``ray``, every stage a task on that Ray cluster)."""
     from .cli import build_many
 
     if n < 1:
@@ -248,5 +250,6 @@ def run(n: int, first_seed: int, frames: int, width: int, height: int, jobs: int
     seed_list = seeds(n, first_seed)
     paths = write_manifests(root / "sweep" / "manifests", seed_list, frames, width, height)
     ms = [mf.load(str(p)) for p in paths]
-    build_many(ms, None, None, jobs, root, keep_going=True, log_dir=root / "sweep" / "logs")
+    build_many(ms, None, None, jobs, root, keep_going=True, log_dir=None if ray is not None else root / "sweep" / "logs",
+               ray=ray)
     return write_report(collect(root, seed_list), root / "sweep")

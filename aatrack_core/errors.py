@@ -26,6 +26,9 @@ class InputError(AatrackError):
             parts.append(f"field '{field}'")
         super().__init__(": ".join(parts) + ": " + message)
 
+    def __reduce__(self):  # rebuilt from its parts (a cluster task's error crosses processes pickled)
+        return (type(self), (self.file, self.reason, self.record, self.field))
+
 
 class SchemaError(AatrackError):
     """An artifact does not match its schema: names the file and the column."""
@@ -35,6 +38,10 @@ class SchemaError(AatrackError):
         self.column = column
         where = f"{self.file}: column '{column}'" if column else self.file
         super().__init__(f"{where}: {message}")
+        self.reason = message
+
+    def __reduce__(self):
+        return (type(self), (self.file, self.reason, self.column))
 
 
 class ConfigError(AatrackError):

@@ -131,10 +131,11 @@ def _summary(rows: list, runs: int) -> dict:
 POOLED = "pooled"
 
 
-def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir: Path | None = None) -> dict:
+def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir: Path | None = None,
+            ray: str | None = None) -> dict:
     """Every variant and appearance model on every object of the sequences ``names`` (manifest names or paths).
     The table names each sequence by its manifest's name; with more than one sequence a ``pooled`` entry holds
-    every object of them all."""
+    every object of them all. With ``ray`` (a cluster address, or '' / 'local'), each job is a Ray task."""
     filter_params(cfg.params)  # a bad override fails here, not in a worker
     jobs = []
     label, scored = {}, {}
@@ -157,7 +158,16 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
         raise ConfigError(f"two of the sequences share a manifest name: {', '.join(names)}")
     workers = cfg.workers or min(os.cpu_count() or 1, 2)
     results = []
-    if workers > 1:
+    if ray is not None:
+        from aatrack_build.cluster import map_jobs
+
+        # workers run elsewhere: paths absolute (the sequences and the build folder on a file system they share)
+        where = {n: str(Path(n).resolve()) if Path(n).exists() else n for n in names}
+        label.update({where[n]: label[n] for n in names})
+        jobs = [(where[j[0]], str(Path(j[1]).resolve()), *j[2:]) for j in jobs]
+        for r in progress(map_jobs(_job, jobs, ray), "tracking", total=len(jobs)):
+            results.append(r)
+    elif workers > 1:
         with mp.get_context("fork").Pool(workers) as pool:
             for r in progress(pool.imap_unordered(_job, jobs, chunksize=2), "tracking", total=len(jobs)):
                 results.append(r)

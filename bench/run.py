@@ -266,6 +266,80 @@ def noop_rebuild() -> dict:
     return {"median_s": round(statistics.median(ts), 3), "stages_skipped": skipped, "exit_code": r.returncode}
 
 
+def _stages_built(root: Path, mans: list[str]) -> str:
+    """How many of the sequences' stages have a stamp (finished), as 'done of all'."""
+    from aatrack_build.pipeline import Pipeline
+    from aatrack_core import manifest as mf
+
+    done = total = 0
+    for man in mans:
+        p = Pipeline(mf.load(man), root)
+        for s in p.stages():
+            total += 1
+            done += p.layout.stamp(s.name).exists()
+    return f"{done} of {total}"
+
+
+@bench
+def cluster() -> dict:
+    """Wall seconds of building the same N small random variants (BENCH_CLUSTER_N, default 4; 40 frames at
+    320x180) from nothing, side by side in one run: locally with --jobs 2, and on a local Ray cluster of a head
+    with no CPU and two one-CPU workers (the same two cores). Beside it, the cluster's scheduling overhead per
+    task: the median round trip of an empty task, one at a time and 200 at once. A variant whose own checks fail
+    (a build exits 1) has still run every stage: the stages with a stamp are counted."""
+    import os
+    import subprocess
+
+    from aatrack_build import cluster as cl
+
+    n = int(os.environ.get("BENCH_CLUSTER_N", "4"))
+    root = Path(__file__).resolve().parent.parent
+    aatrack = str(root / ".venv" / "bin" / "aatrack")
+    out = {"sequences": n}
+    with tempfile.TemporaryDirectory() as d:
+        mans = []
+        for k in range(n):
+            p = Path(d) / f"bench_rv{k}.toml"
+            p.write_text(f'name = "bench_rv{k}"\n[source]\nkind = "synth"\n[synth]\nvariant = "random"\n'
+                         f'seed = {7100 + k}\nframes = 40\nwidth = 320\nheight = 180\n'
+                         '[stages.check]\nenforce_truth = false\n')
+            mans.append(str(p))
+        env = {**os.environ, "AATRACK_QUIET": "1"}
+        t0 = time.perf_counter()
+        r = subprocess.run([aatrack, "build", *mans, "--jobs", "2", "--root", f"{d}/local"], capture_output=True,
+                           text=True, env=env)
+        out["local_jobs2_s"] = round(time.perf_counter() - t0, 1)
+        out["local_built"] = _stages_built(Path(d) / "local", mans)
+        address = cl.start_local_cluster(workers=2, cpus=1, head_cpus=0)
+        try:
+            t0 = time.perf_counter()
+            r = subprocess.run([aatrack, "build", *mans, "--root", f"{d}/ray", "--ray", address], capture_output=True,
+                               text=True, env={**os.environ, "AATRACK_QUIET": "1"})  # with the cluster's auth mode
+            out["cluster_2_workers_s"] = round(time.perf_counter() - t0, 1)
+            out["cluster_built"] = _stages_built(Path(d) / "ray", mans)
+            out["cluster_errors"] = [ln for ln in r.stderr.splitlines() if ln.startswith("Error:")][:4] or \
+                r.stderr.strip().splitlines()[-1:]
+            import ray
+
+            ray.init(address=address)
+            noop = ray.remote(lambda: None).options(num_cpus=1)
+            ray.get(noop.remote())  # warm the workers
+            one = []
+            for _ in range(20):
+                t0 = time.perf_counter()
+                ray.get(noop.remote())
+                one.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            ray.get([noop.remote() for _ in range(200)])
+            out["task_round_trip_ms_one_at_a_time"] = round(1000 * statistics.median(one), 2)
+            out["task_ms_each_200_at_once"] = round(1000 * (time.perf_counter() - t0) / 200, 2)
+            ray.shutdown()
+        finally:
+            cl.stop_local_cluster()
+    out["cluster_over_local"] = round(out["cluster_2_workers_s"] / out["local_jobs2_s"], 3)
+    return out
+
+
 @bench
 def peers() -> dict:
     """OpenCV CSRT and KCF (opencv-contrib, in .venv-peers) on the same objects and protocol as `aatrack track`."""
