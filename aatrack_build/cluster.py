@@ -26,9 +26,10 @@ from aatrack_core import manifest as mf
 from aatrack_core.errors import AatrackError
 from aatrack_core.ui import console, info
 
+
 def cpus_of(p, name: str) -> int:
     """CPUs a stage asks for: the threads its config gives it (SfM extracts and matches on ``threads``, two by
-    default, and maps on one), one for a stage without such a setting. Never more than the largest node has."""
+    default, and maps on one), one for a stage without such a setting (``build`` caps it at the largest node)."""
     return max(int(getattr(p.config(name), "threads", 1)), 1)
 
 
@@ -75,10 +76,9 @@ def _die_with_parent() -> None:
 
 def _run_stage(manifest_path: str, root: str, name: str, forced: bool, *upstream) -> str:
     """One stage of one sequence on a worker: the very command a local build of that stage runs
-    (``aatrack build SEQ --until STAGE``, its upstream already fresh), in its own process, so the stage's bytes are a
-    local build's (run inside a long-lived worker, the cloud stage's RANSAC threshold came out 0.1 % apart in some
-    runs). Its attempt is logged in ``attempts_log``; a stage that fails with the project's error raises it (not
-    retried)."""
+    (``aatrack build SEQ --until STAGE``, its upstream already fresh), in its own process that dies with the worker:
+    the stage loads what a local build loads, and a retry never overlaps an orphan still writing. Its attempt is
+    logged in ``attempts_log``; a stage that fails with the project's error raises it (not retried)."""
     import subprocess
     import sys
 

@@ -27,6 +27,7 @@ from aatrack_core.layout import Layout
 from aatrack_core.ui import info, progress
 from aatrack_core.vehicles import CATEGORIES
 
+from .tracks import Config as TracksConfig
 from .tracks import border_cut
 
 FORMATS = ("got10k", "lasot", "mot", "vot")
@@ -65,7 +66,7 @@ class _Objects:
             vis = np.zeros(len(span))
             vis[pos] = np.asarray(t["visible_fraction"], float)[idx]
             cut = np.zeros(len(span), bool)
-            cut[pos] = border_cut(box[pos], W, H, 2.0).any(1)
+            cut[pos] = border_cut(box[pos], W, H, TracksConfig().border_px).any(1)
             cls = int(np.bincount(np.asarray(t["class_id"])[idx]).argmax())
             self.items.append({"track_id": int(k), "frames": span, "box": box, "has": has, "occluded": occ,
                                "visible": vis, "cut": cut, "cls": cls, "absent": occ | ~has})
