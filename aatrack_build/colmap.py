@@ -61,6 +61,26 @@ def extract(db: Path, image_dir: Path, names: list[str], camera_model: str, came
                               reader_options=reader, extraction_options=ex, device=pycolmap.Device.cpu)
 
 
+def set_camera(db: Path, camera_model: str, camera_params: list[float]) -> None:
+    """Give the database's one shared camera this model and these (prior) parameters: features and matches do not
+    depend on them, so a change of camera model or prior reuses them."""
+    with pycolmap.Database.open(str(db)) as d:
+        cams = d.read_all_cameras()
+        if len(cams) != 1:
+            raise ValueError(f"{db}: {len(cams)} cameras; one shared camera expected")
+        old = cams[0]
+        cam = pycolmap.Camera(model=camera_model, width=old.width, height=old.height, params=list(camera_params))
+        cam.camera_id = old.camera_id
+        cam.has_prior_focal_length = True
+        d.update_camera(cam)
+
+
+def clear_matches(db: Path) -> None:
+    with pycolmap.Database.open(str(db)) as d:
+        d.clear_matches()
+        d.clear_two_view_geometries()
+
+
 def image_names_in_db(db: Path) -> list[str]:
     if not db.exists():
         return []

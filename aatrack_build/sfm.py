@@ -5,8 +5,11 @@ of view), sequential matching in frame order, incremental mapping; the largest
 model is kept and the others are reported. Outputs: the sparse model in
 COLMAP's binary files (``sfm/model/``), ``sfm/poses_sfm.parquet`` and
 ``sfm/report.json``; COLMAP's own log goes to ``sfm/log/`` and wall times per phase to ``sfm/timing.json``
-(neither is a checksummed output: they differ from run to run). A killed run
-resumes after the last finished phase (features, matches).
+(neither is a checksummed output: they differ from run to run). Features and
+matches are kept in ``.cache/sfm/`` keyed by the settings they depend on
+(``FEATURE_KEYS``, ``MATCH_KEYS``), so a change of camera model, focal prior or
+mapper option maps again on them; a killed run resumes after the last finished
+phase (features, matches).
 """
 
 from __future__ import annotations
@@ -115,49 +118,13 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         raise StageError(f"{layout.frames}: {len(names)} frame(s) is too short to reconstruct (need at least 3)")
 
     work = layout.work("sfm")
-    key = json.dumps({"cfg": asdict(cfg), "names": names, "frames_sha": _sha(layout.frames),
-                      "detections_sha": _sha(layout.detections) if cfg.mask_vehicles else None}, sort_keys=True)
-    if work.exists() and (work / "key.json").exists() and (work / "key.json").read_text() != key:
-        shutil.rmtree(work)
+    remove(work)
     work.mkdir(parents=True, exist_ok=True)
-    (work / "key.json").write_text(key)
-    db = work / "database.db"
-    phases = json.loads((work / "phases.json").read_text()) if (work / "phases.json").exists() else {}
-    timing = phases.get("timing", {})
     log = work / "log"
+    db, timing = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log)
 
     with colmap.log_to(log):
-        if "extract" not in phases:
-            remove(db)
-            t0 = time.time()
-            params = camera_params(cfg, W, H)
-            masks = None
-            if cfg.mask_vehicles:
-                from . import vehicle_mask
-
-                masks = work / "masks"
-                remove(masks)
-                boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names),
-                                                    vehicle_mask.Margin(), W, H)
-                phases["masked_fraction"] = vehicle_mask.write_masks(masks, names, boxes, W, H)
-            colmap.import_images(db, image_dir, names, cfg.camera_model, params)
-            chunk = 25
-            for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
-                colmap.extract(db, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features, cfg.threads,
-                               cfg.first_octave, mask_dir=masks)
-            got = colmap.image_names_in_db(db)
-            if got != names:
-                raise StageError(f"{db}: images were imported out of frame order; sequential matching needs frame order")
-            timing["extract_s"] = time.time() - t0
-            phases.update(extract=True, timing=timing)
-            atomic_write_text(work / "phases.json", json.dumps(phases))
-        if "match" not in phases:
-            t0 = time.time()
-            info("  sfm: sequential matching ...")
-            colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
-            timing["match_s"] = time.time() - t0
-            phases.update(match=True, timing=timing)
-            atomic_write_text(work / "phases.json", json.dumps(phases))
+        colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H))
         t0 = time.time()
         prior = camera_params(cfg, W, H)[0]
         models = _map(cfg, db, image_dir, work / "maps", len(names), cfg.refine_focal)
@@ -190,11 +157,13 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "focal_prior_px": prior,
         "focal_change_pct": 100 * (float(next(iter(rec.cameras.values())).params[0]) / prior - 1),
         "focal_refinement_rejected_pct": rejected,
-        "masked_pixel_fraction": phases.get("masked_fraction"),
+        "masked_pixel_fraction": timing.pop("masked_fraction", None),
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
+    reused = timing.pop("reused", [])
     timing_report = {"timing_s": {k: round(v, 2) for k, v in timing.items()},
-                     "s_per_frame": {k.replace("_s", ""): round(v / len(names), 4) for k, v in timing.items()}}
+                     "s_per_frame": {k.replace("_s", ""): round(v / len(names), 4) for k, v in timing.items()},
+                     "reused_from_cache": reused}
     if frac < cfg.min_registered_fraction:
         raise StageError(f"sfm registered {sum(reg)}/{len(names)} frames ({100 * frac:.1f} % < "
                          f"{100 * cfg.min_registered_fraction:.0f} %); other models: {others}. Unregistered: "
@@ -231,6 +200,103 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         msg += f"; unregistered frames: {_ranges(report['unregistered_frames'])}"
     info(msg)
     return layout.sfm
+
+
+FEATURE_KEYS = ("max_features", "first_octave", "mask_vehicles")
+"""The settings features depend on; a change of any other setting reuses them (as hloc keys its features)."""
+MATCH_KEYS = ("overlap", "quadratic_overlap")
+"""The settings matches depend on, besides the features'."""
+CACHE_KEEP = 2
+"""Feature and match databases kept per sequence (the newest by use): two lets a user switch between two settings
+of one option without extracting again; a database of seq0 (887 frames) takes about 200 MB."""
+
+
+def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: list[str], W: int, H: int,
+                          work: Path, log: Path) -> tuple[Path, dict]:
+    """The matched database for these frames and settings, from the stage's cache when one was made before.
+
+    Features are keyed by the frames, the detections (they make the masks) and ``FEATURE_KEYS``; matches by the
+    features' key and ``MATCH_KEYS``. A killed run resumes from the last database finished: each is written under
+    a temporary name and renamed when complete. Returns the database and the phases' times (``reused`` lists the
+    phases taken from the cache)."""
+    from . import colmap
+
+    c = asdict(cfg)
+    fkey = _digest({"names": names, "frames_sha": _sha(layout.frames), "pycolmap": colmap.version(),
+                    "detections_sha": _sha(layout.detections) if cfg.mask_vehicles else None,
+                    "code": _code_version("aatrack_build.vehicle_mask") if cfg.mask_vehicles else None,
+                    **{k: c[k] for k in FEATURE_KEYS}})
+    mkey = _digest({"features": fkey, **{k: c[k] for k in MATCH_KEYS}})
+    cache = layout.cache("sfm")
+    cache.mkdir(parents=True, exist_ok=True)
+    fdb, mdb = cache / f"features-{fkey}.db", cache / f"matches-{fkey}-{mkey}.db"
+    meta = cache / f"features-{fkey}.json"
+    timing: dict = {"reused": []}
+    with colmap.log_to(log):
+        if not mdb.exists() and not fdb.exists():
+            t0 = time.time()
+            tmp = cache / f".features-{fkey}.db.tmp"
+            remove(tmp)
+            params = camera_params(cfg, W, H)
+            masks = None
+            extra = {}
+            if cfg.mask_vehicles:
+                from . import vehicle_mask
+
+                masks = work / "masks"
+                boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names), vehicle_mask.Margin(), W, H)
+                extra["masked_fraction"] = vehicle_mask.write_masks(masks, names, boxes, W, H)
+            colmap.import_images(tmp, image_dir, names, cfg.camera_model, params)
+            chunk = 25
+            for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
+                colmap.extract(tmp, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features,
+                               cfg.threads, cfg.first_octave, mask_dir=masks)
+            if colmap.image_names_in_db(tmp) != names:
+                raise StageError(f"{tmp}: images were imported out of frame order; sequential matching needs frame order")
+            extra["extract_s"] = time.time() - t0
+            atomic_write_text(meta, json.dumps(extra))
+            tmp.replace(fdb)
+            timing.update(extra)
+        else:
+            timing["reused"].append("extract")
+            timing["masked_fraction"] = json.loads(meta.read_text()).get("masked_fraction") if meta.exists() else None
+        if not mdb.exists():
+            t0 = time.time()
+            tmp = cache / f".matches-{fkey}-{mkey}.db.tmp"
+            shutil.copyfile(fdb, tmp)
+            colmap.clear_matches(tmp)
+            info("  sfm: sequential matching ...")
+            colmap.match_sequential(tmp, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
+            timing["match_s"] = time.time() - t0
+            tmp.replace(mdb)
+        else:
+            timing["reused"].append("match")
+    for p in (fdb, mdb):
+        p.touch()
+    _evict(cache)
+    return mdb, timing
+
+
+def _evict(cache: Path) -> None:
+    """Keep the ``CACHE_KEEP`` newest feature and match databases (and their notes)."""
+    for prefix in ("features-", "matches-"):
+        dbs = sorted(cache.glob(f"{prefix}*.db"), key=lambda p: p.stat().st_mtime, reverse=True)
+        for p in dbs[CACHE_KEEP:]:
+            remove(p)
+            if prefix == "features-":
+                remove(p.with_suffix(".json"))
+
+
+def _digest(obj) -> str:
+    import hashlib
+
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _code_version(module: str) -> str:
+    import importlib
+
+    return _sha(Path(importlib.import_module(module).__file__))
 
 
 def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, n: int, refine_focal: bool) -> dict:

@@ -123,6 +123,11 @@ class Layout:
         """Scratch space of a running stage; removed or reused on rerun."""
         return self.dir / ".work" / stage
 
+    def cache(self, stage: str) -> Path:
+        """Intermediate results a stage keeps between runs, keyed by the settings that made them (SfM's features
+        and matches); not outputs, and kept when the stage finishes."""
+        return self.dir / ".cache" / stage
+
     @property
     def effective_config(self) -> Path:
         return self.dir / "config.json"

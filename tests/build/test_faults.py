@@ -56,9 +56,8 @@ def _kill_during(root: Path, force: str, ready, timeout: float = 300) -> None:
     assert proc.returncode == -signal.SIGKILL
 
 
-def _mapping_started(d: Path) -> bool:
-    ph = d / ".work" / "sfm" / "phases.json"
-    return ph.exists() and "match" in json.loads(ph.read_text())
+def _features_extracted(d: Path) -> bool:
+    return any((d / ".cache" / "sfm").glob("features-*.db"))
 
 
 def _some_depth_baked(d: Path) -> bool:
@@ -66,10 +65,11 @@ def _some_depth_baked(d: Path) -> bool:
     return m.is_dir() and len(list(m.glob("0*.npz"))) >= 5
 
 
-@pytest.mark.parametrize("stage,ready", [("sfm", _mapping_started), ("depth", _some_depth_baked)])
+@pytest.mark.parametrize("stage,ready", [("sfm", _features_extracted), ("depth", _some_depth_baked)])
 def test_sigkill_then_rerun_gives_the_uninterrupted_artifacts(tiny_build, tmp_path, stage, ready):
     reference = _outputs(tiny_build)
     p = _copy(tiny_build, tmp_path)
+    shutil.rmtree(p.layout.cache("sfm"), ignore_errors=True)  # extract again: the kill lands in matching or mapping
     _kill_during(tmp_path, stage, ready)
     assert not p.layout.stamp(stage).exists()  # the killed stage does not pass for finished
     assert p.state(stage).status == "missing"
@@ -101,6 +101,25 @@ def test_a_change_reruns_exactly_the_stages_downstream(tiny_build, tmp_path):
         assert st[stage].status == "stale" and f"config changed: {next(iter(change))}" in st[stage].reason
         res = {s.stage: s.status for s in p.run(until="check")}
         assert [k for k, v in res.items() if v == "built"] == rerun, res
+
+
+def test_a_mapper_or_camera_change_reuses_features_and_matches(tiny_build, tmp_path):
+    _copy(tiny_build, tmp_path)
+    m = tiny_build.manifest
+
+    def build(sfm: dict) -> dict:
+        stages = {k: dict(v) for k, v in m.stages.items()}
+        stages["sfm"] = {**stages.get("sfm", {}), **sfm}
+        p = Pipeline(dataclasses.replace(m, stages=stages), tmp_path)
+        p.run(until="sfm")
+        return json.loads((p.layout.sfm / "timing.json").read_text())
+
+    assert build({"camera_model": "SIMPLE_RADIAL", "global_ba_ratio": 2.0})["reused_from_cache"] == ["extract", "match"]
+    assert build({"overlap": 6})["reused_from_cache"] == ["extract"]
+    got = build({"max_features": 1200})
+    assert got["reused_from_cache"] == [] and got["timing_s"]["extract_s"] > 0
+    # the newest two of each kind are kept
+    assert len(list((tmp_path / "tiny" / ".cache" / "sfm").glob("features-*.db"))) == 2
 
 
 def test_a_damaged_artifact_is_detected_and_rebuilt_never_used(tiny_build, tmp_path):
