@@ -5,8 +5,10 @@ observations (vehicles), points near any camera centre (threshold relative to
 the flight height), then statistical outliers (10 neighbours, keep mean
 neighbour distances inside d_avg ± σ_lim with σ_lim = k·std), fit the ground
 plane with RANSAC (the lowest plane with support, inlier distance from the
-points' triangulation noise), drop points below it. Then scale from camera height above
-the plane against AU-AIR's reported altitude, and heading/position from GPS.
+points' triangulation noise), drop points below it. Then metric scale: from camera height above
+the plane against the reported altitude; without one from the GPS track's length; without either
+from the vehicles' sizes (``scale``); heading and position from GPS where there is any (else the
+ground frame's x axis is arbitrary and there is no geo-reference).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from aatrack_core.geometry import qvec_to_rotmat, rotmat_to_qvec
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info
 
-CODE = ("aatrack_build.colmap", "aatrack_build.vehicle_mask", "aatrack_core.o3d")
+CODE = ("aatrack_build.colmap", "aatrack_build.vehicle_mask", "aatrack_build.scale", "aatrack_core.o3d")
 EARTH_R = 6378137.0
 
 
@@ -59,6 +61,12 @@ class Config:
     than this share of its observations is a vehicle the extraction masks missed (a box the detector did not give
     in some frames), not static structure. Half: the majority of the images that made the point say what it is;
     no rule depends on how long a point was in view."""
+    min_gps_spread_m: float = 30.0
+    """The GPS track gives the scale (when no altitude does) only when its positions spread this far (RMS about
+    their mean): GPS errs by a few metres, so a shorter track's length is mostly that error."""
+    min_vehicle_boxes: int = 30
+    """The vehicles' sizes give the scale (when no flight data does) only from at least this many boxes: one box's
+    scale errs by about 5 % (the quartiles' spread on generated sequences), and the median of 30 by about 1 %."""
     seed: int = 0
 
 
@@ -168,39 +176,56 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                          f"(< {100 * cfg.min_inlier_ratio:.0f} %); the scene may not be flat or the cloud is noisy. "
                          f"Try a larger ransac_threshold_frac (now {cfg.ransac_threshold_frac}).")
 
-    # metric scale from reported altitude vs height above the plane
-    hc = C @ plane[:3] + plane[3]
-    alt = np.array(frames["altitude_m"])[reg]
-    good = (alt > 1.0) & (hc > 0)
-    if good.sum() < 3:
-        raise StageError(f"{layout.frames}: too few frames with altitude > 1 m to give the scene metric scale")
-    s = float(np.median(alt[good] / hc[good]))
-    alt_res = float(np.sqrt(np.mean((s * hc[good] - alt[good]) ** 2)))
-
-    # ground frame: z = plane normal; heading and position from GPS
+    # ground frame: z = plane normal
     n = plane[:3]
     e1 = np.cross([0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0], n)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     B = np.stack([e1, e2, n])  # sfm -> plane coordinates (right-handed, z up)
     p0 = -plane[3] * n  # a point on the plane
-    uv = s * ((C - p0) @ B[:2].T)
-    lat, lon = np.array(frames["latitude"])[reg], np.array(frames["longitude"])[reg]
-    lat0, lon0 = float(np.mean(lat)), float(np.mean(lon))
-    g = enu(lat, lon, lat0, lon0)
-    a, b = uv - uv.mean(0), g - g.mean(0)
-    U, S_, Vt = np.linalg.svd(b.T @ a)
-    D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt))])
-    R2 = U @ D @ Vt
-    if np.linalg.det(R2) < 0:
-        raise StageError("camera path and GPS track have opposite handedness; the model is mirrored")
-    spread_uv = np.sqrt((a ** 2).sum(1).mean())
-    scale_gps = float(s * (S_ @ np.diag(D)) / (a ** 2).sum()) if spread_uv > 5.0 else float("nan")
-    t2 = g.mean(0) - R2 @ uv.mean(0)
-    gps_res = float(np.sqrt(np.mean(((uv @ R2.T + t2) - g) ** 2) * 2))
-    if gps_res > cfg.max_gps_residual_m:
-        raise StageError(f"camera centres and GPS disagree by {gps_res:.1f} m RMS after the fit "
-                         f"(> {cfg.max_gps_residual_m} m): wrong frames, a broken model, or bad GPS")
+
+    # metric scale: reported altitude vs height above the plane, else the GPS track, else the vehicles' sizes
+    hc = C @ plane[:3] + plane[3]
+    alt = np.array(frames["altitude_m"], float)[reg]
+    good = np.isfinite(alt) & (alt > 1.0) & (hc > 0)
+    s_alt = float(np.median(alt[good] / hc[good])) if good.sum() >= 3 else float("nan")
+    alt_res = float(np.sqrt(np.mean((s_alt * hc[good] - alt[good]) ** 2))) if good.sum() >= 3 else float("nan")
+    veh = _vehicle_scale(layout, frames, poses, B, p0, s_alt if np.isfinite(s_alt) else 30.0 / h_med)
+    lat, lon = np.array(frames["latitude"], float)[reg], np.array(frames["longitude"], float)[reg]
+    has_gps = np.isfinite(lat) & np.isfinite(lon)
+    uv1 = (C - p0) @ B[:2].T  # camera positions on the plane, model units
+    R2, t2, scale_gps, gps_res, geo = np.eye(2), np.zeros(2), float("nan"), float("nan"), None
+    if has_gps.sum() >= 3:
+        lat0, lon0 = float(np.mean(lat[has_gps])), float(np.mean(lon[has_gps]))
+        g = enu(lat[has_gps], lon[has_gps], lat0, lon0)
+        a, b = uv1[has_gps] - uv1[has_gps].mean(0), g - g.mean(0)
+        U, S_, Vt = np.linalg.svd(b.T @ a)
+        D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt))])
+        R2 = U @ D @ Vt
+        if np.linalg.det(R2) < 0:
+            raise StageError("camera path and GPS track have opposite handedness; the model is mirrored")
+        if np.sqrt((b ** 2).sum(1).mean()) >= cfg.min_gps_spread_m:
+            scale_gps = float((S_ @ np.diag(D)) / (a ** 2).sum())
+        geo = {"latitude": lat0, "longitude": lon0}
+    if np.isfinite(s_alt):
+        s, source = s_alt, "altitude"
+    elif np.isfinite(scale_gps):
+        s, source = scale_gps, "gps"
+    elif veh["boxes"] >= cfg.min_vehicle_boxes:
+        s, source = veh["scale"], "vehicles"
+    else:
+        raise StageError(f"{layout.frames}: nothing gives the scene metric scale: no altitude, a GPS track shorter "
+                         f"than {cfg.min_gps_spread_m:g} m, and {veh['boxes']} usable vehicle boxes (need "
+                         f"{cfg.min_vehicle_boxes}); give a flight log or detections of cars")
+    uv = s * uv1
+    if geo is not None:
+        t2 = g.mean(0) - R2 @ uv[has_gps].mean(0)
+        gps_res = float(np.sqrt(np.mean(((uv[has_gps] @ R2.T + t2) - g) ** 2) * 2))
+        if gps_res > cfg.max_gps_residual_m:
+            raise StageError(f"camera centres and GPS disagree by {gps_res:.1f} m RMS after the fit "
+                             f"(> {cfg.max_gps_residual_m} m): wrong frames, a broken model, or bad GPS")
+    else:
+        t2 = -uv.mean(0)  # no geo-reference: the origin under the path's middle
     R3 = np.eye(3)
     R3[:2, :2] = R2
     R = R3 @ B
@@ -233,13 +258,14 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     schema.write_json({
         "plane_sfm": list(map(float, plane)), "inlier_ratio": ratio, "ransac_threshold_m": float(s * threshold),
         "inlier_rms_m": float(s * np.sqrt(np.mean(height_sfm[inlier] ** 2))),
-        "scale": s, "scale_gps": scale_gps, "scale_source": "altitude", "R": R.tolist(), "t": t.tolist(),
-        "sim3": sim3.tolist(), "geo_reference": {"latitude": lat0, "longitude": lon0},
+        "scale": s, "scale_gps": scale_gps, "scale_altitude": s_alt, "scale_vehicles": veh,
+        "scale_source": source, "R": R.tolist(), "t": t.tolist(), "sim3": sim3.tolist(), "geo_reference": geo,
         "gps_residual_rms_m": gps_res, "altitude_residual_rms_m": alt_res, "counts": counts,
     }, "ground_plane", layout.ground_plane)
     info(f"  points kept {counts['kept']}, vehicle {counts['vehicle']}, near camera {counts['near_camera']}, "
          f"statistical {counts['statistical']}, below ground {counts['below_ground']}; plane inliers {100 * ratio:.1f} %; scale {s:.4f} m/unit "
-         f"(GPS {scale_gps:.4f}); GPS residual {gps_res:.2f} m")
+         f"from {source} (GPS {scale_gps:.4f}, vehicles {veh['scale']:.4f} from {veh['boxes']} boxes, quartiles "
+         f"±{veh['iqr_pct']:.1f} %); GPS residual {gps_res:.2f} m")
     return layout.ground_plane
 
 
@@ -281,6 +307,24 @@ def _in_vehicle_boxes(obs: dict, n_points: int, frames: dict, layout: Layout, cf
     boxes = vehicle_mask.boxes_by_frame(layout.detections, len(frames["frame"]), vehicle_mask.Margin(), W, H)
     hit = vehicle_mask.inside(boxes, obs["frame"], obs["xy"])
     return vehicle_mask.share_inside(obs["row"], hit, n_points) > cfg.vehicle_share
+
+
+def _vehicle_scale(layout: Layout, frames: dict, poses: dict, B: np.ndarray, p0: np.ndarray, s_guess: float) -> dict:
+    """The scale the vehicle boxes give (``scale.fit_boxes`` in plane coordinates, model units), summarised."""
+    from aatrack_core.geometry import intrinsics_matrix
+
+    from . import scale
+
+    cams = []
+    for r, q, tt, fx, fy, cx, cy in zip(poses["registered"], poses["qvec"], poses["tvec"], poses["fx"], poses["fy"],
+                                        poses["cx"], poses["cy"]):
+        if not r:
+            cams.append(None)
+            continue
+        Ri = qvec_to_rotmat(q)
+        cams.append((intrinsics_matrix(fx, fy, cx, cy), Ri @ B.T, Ri @ p0 + np.asarray(tt)))
+    det = schema.read_parquet(layout.detections, "detections", columns=["frame", "class_id", "x", "y", "w", "h"]).to_pydict()
+    return scale.summary(scale.fit_boxes(cams, det, frames["width"][0], frames["height"][0], 1.0 / s_guess))
 
 
 def _write_ply(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:

@@ -1,5 +1,8 @@
-"""Stage ``ingest``: AU-AIR annotation JSON + frames -> frames.parquet, detections.parquet.
+"""Stage ``ingest``: the input -> frames.parquet, detections.parquet.
 
+AU-AIR annotation JSON with its frames (``auair``, ``synth``), or a folder of
+frames or a video file with MOTChallenge / VisDrone detections, a single-object
+target and optional flight data (``frames``, ``video``: see ``sources``).
 Every record and box is validated; the first problem stops the stage with one
 line naming the file, the record and the field, and nothing is published.
 """
@@ -20,7 +23,7 @@ from aatrack_core.ui import info, progress
 
 from . import auair
 
-CODE = ("aatrack_build.auair",)
+CODE = ("aatrack_build.auair", "aatrack_build.sources", "aatrack_core.formats")
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,14 @@ def inputs(layout: Layout, m: mf.Manifest, cfg: Config) -> list[Path]:
     ann, images = mf.input_paths(m, layout)
     if m.source.kind == "synth":
         return []  # the synth stage's outputs are inputs already
+    if m.source.kind in ("frames", "video"):
+        s = m.source
+        files = [p for p in (s.detections, s.target, s.video_file) if p is not None]
+        if s.flight_log not in ("", "exif"):
+            files.append(Path(s.flight_log))
+        if s.kind == "frames" and images.is_dir():
+            files += sorted(p for p in images.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+        return [Path(p) for p in files]
     found = sorted(p for p in images.glob("frame_*.jpg") if _selected_by_name(m, p.name)) if images.is_dir() else []
     return [ann, *found]
 
@@ -156,19 +167,64 @@ def tables(recs: list[auair.Record], cats: list[str]) -> tuple[dict, dict]:
         "y": [b.top for _, b in rows],
         "w": [b.width for _, b in rows],
         "h": [b.height for _, b in rows],
+        "hint_id": np.full(len(rows), -1, np.int32),
     }
     return frames, dets
 
 
+def read_other(cfg: Config, layout: Layout, m: mf.Manifest) -> tuple[dict, dict, dict]:
+    """Tables and report of a ``frames`` or ``video`` source (decoding a video into the build's source/images)."""
+    from . import sources
+
+    s = m.source
+    if s.kind == "frames":
+        fr, total = sources.folder_frames(m, cfg.check_images)
+        label = Path(s.images).name
+    else:
+        fr, total = sources.decode_video(m, layout.images)
+        label = Path(s.video_file).stem
+    dets = sources.detections(m, fr, total)
+    fl, camera = sources.flight_data(m, fr)
+    t = np.array([f.time_s for f in fr])
+    t = t - t[0]
+    gap = np.r_[0.0, np.diff(t)]
+    nan = np.full(len(fr), np.nan)
+    frames = {
+        "frame": np.arange(len(fr), dtype=np.int32), "image_name": [f.name for f in fr], "video": [label] * len(fr),
+        "video_frame": [f.number for f in fr], "timestamp_ms": np.round(t * 1000).astype(np.int64), "time_s": t,
+        "gap_s": gap, "width": [f.width for f in fr], "height": [f.height for f in fr],
+        "latitude": fl["latitude"], "longitude": fl["longitude"], "altitude_m": fl["altitude_m"],
+        **{k: nan for k in ("linear_x", "linear_y", "linear_z", "angle_phi", "angle_theta", "angle_psi")},
+    }
+    from aatrack_core.vehicles import CATEGORIES
+
+    cls = np.asarray(dets["class_id"], int)
+    report = {
+        "annotations": str(s.detections or s.target or ""), "source": s.kind, "records_in_file": int(total),
+        "frames": len(fr), "boxes": int(len(cls)), "videos": {label: len(fr)},
+        "boxes_per_class": {c: int((cls == k).sum()) for k, c in enumerate(CATEGORIES)},
+        "gaps_over_max": [{"after": a.name, "before": b.name, "gap_s": float(g)}
+                          for a, b, g in zip(fr, fr[1:], gap[1:]) if g > cfg.max_gap_s],
+        "max_gap_s": cfg.max_gap_s,
+        "flight": {"log": s.flight_log or None, "frames_with_gps": int(np.isfinite(fl["latitude"]).sum()),
+                   "frames_with_altitude": int(np.isfinite(fl["altitude_m"]).sum())},
+        "camera": camera or None,
+    }
+    return frames, dets, report
+
+
 def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     ann, images = mf.input_paths(m, layout)
-    recs, cats, report = read(ann, images, m, cfg)
+    if m.source.kind in ("frames", "video"):
+        frames, dets, report = read_other(cfg, layout, m)
+    else:
+        recs, cats, report = read(ann, images, m, cfg)
+        frames, dets = tables(recs, cats)
     exp = m.expected
     if "frames" in exp and exp["frames"] != report["frames"]:
-        raise InputError(ann, f"manifest {m.path.name} expects {exp['frames']} frames, the selection has {report['frames']}")
+        raise InputError(ann or m.path, f"manifest {m.path.name} expects {exp['frames']} frames, the selection has {report['frames']}")
     if "boxes" in exp and exp["boxes"] != report["boxes"]:
-        raise InputError(ann, f"manifest {m.path.name} expects {exp['boxes']} boxes, the selection has {report['boxes']}")
-    frames, dets = tables(recs, cats)
+        raise InputError(ann or m.path, f"manifest {m.path.name} expects {exp['boxes']} boxes, the selection has {report['boxes']}")
     # validate both before publishing either
     schema.to_table(frames, schema.load("frames"), layout.frames)
     schema.to_table(dets, schema.load("detections"), layout.detections)

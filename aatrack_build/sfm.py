@@ -34,8 +34,12 @@ CODE = ("aatrack_build.colmap", "aatrack_build.vehicle_mask")
 
 @dataclass(frozen=True)
 class Config:
-    hfov_deg: float = 79.6
-    """Horizontal field of view of the camera; gives the focal-length prior (Bebop 2 video: about 80 degrees)."""
+    hfov_deg: float | None = None
+    """Horizontal field of view of the camera; gives the focal-length prior. None: from the 35 mm equivalent focal
+    length the input states (EXIF, DJI SRT), else ``default_hfov_deg``."""
+    default_hfov_deg: float = 79.6
+    """The prior when neither the manifest nor the input states one (Parrot Bebop 2 video, AU-AIR's camera: about
+    80 degrees; DJI's wide cameras are 70-84)."""
     camera_model: str = "SIMPLE_PINHOLE"
     """COLMAP camera model shared by all frames."""
     refine_focal: bool = True
@@ -94,8 +98,22 @@ def outputs(layout: Layout) -> list[Path]:
     return [layout.sfm / "model", layout.poses_sfm, layout.sfm / "report.json"]
 
 
-def camera_params(cfg: Config, width: int, height: int) -> list[float]:
-    f = (width / 2) / np.tan(np.deg2rad(cfg.hfov_deg) / 2)
+def focal_prior(cfg: Config, layout: Layout, width: int, height: int) -> tuple[float, str]:
+    """The horizontal field of view the focal-length prior comes from, and where it came from."""
+    if cfg.hfov_deg is not None:
+        return float(cfg.hfov_deg), "manifest"
+    rep = json.loads(layout.ingest_report.read_text()) if layout.ingest_report.exists() else {}
+    cam = rep.get("camera") or {}
+    if cam.get("focal_35mm_mm"):
+        from .sources import hfov_from_35mm
+
+        return hfov_from_35mm(cam["focal_35mm_mm"], width, height), f"{cam.get('source', 'input')} 35 mm focal length"
+    return cfg.default_hfov_deg, "default"
+
+
+def camera_params(cfg: Config, width: int, height: int, hfov_deg: float | None = None) -> list[float]:
+    f = (width / 2) / np.tan(np.deg2rad(hfov_deg if hfov_deg is not None else
+                                        (cfg.hfov_deg if cfg.hfov_deg is not None else cfg.default_hfov_deg)) / 2)
     if cfg.camera_model == "SIMPLE_PINHOLE":
         return [f, width / 2, height / 2]
     if cfg.camera_model == "PINHOLE":
@@ -122,11 +140,12 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     work.mkdir(parents=True, exist_ok=True)
     log = work / "log"
     db, timing = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log)
+    hfov, hfov_source = focal_prior(cfg, layout, W, H)
 
     with colmap.log_to(log):
-        colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H))
+        colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H, hfov))
         t0 = time.time()
-        prior = camera_params(cfg, W, H)[0]
+        prior = camera_params(cfg, W, H, hfov)[0]
         models = _map(cfg, db, image_dir, work / "maps", len(names), cfg.refine_focal)
         rejected = None
         rec0, _ = colmap.largest(models)
@@ -154,7 +173,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "mean_track_length": float(rec.compute_mean_track_length()),
         "camera": {"model": next(iter(rec.cameras.values())).model.name,
                    "params": list(map(float, next(iter(rec.cameras.values())).params))},
-        "focal_prior_px": prior,
+        "focal_prior_px": prior, "focal_prior_hfov_deg": hfov, "focal_prior_source": hfov_source,
         "focal_change_pct": 100 * (float(next(iter(rec.cameras.values())).params[0]) / prior - 1),
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
@@ -215,15 +234,17 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
                           work: Path, log: Path) -> tuple[Path, dict]:
     """The matched database for these frames and settings, from the stage's cache when one was made before.
 
-    Features are keyed by the frames, the detections (they make the masks) and ``FEATURE_KEYS``; matches by the
+    Features are keyed by the frames' pixels, the detection boxes (they make the masks) and ``FEATURE_KEYS``; matches by the
     features' key and ``MATCH_KEYS``. A killed run resumes from the last database finished: each is written under
     a temporary name and renamed when complete. Returns the database and the phases' times (``reused`` lists the
     phases taken from the cache)."""
     from . import colmap
 
     c = asdict(cfg)
-    fkey = _digest({"names": names, "frames_sha": _sha(layout.frames), "pycolmap": colmap.version(),
-                    "detections_sha": _sha(layout.detections) if cfg.mask_vehicles else None,
+    from . import vehicle_mask
+
+    fkey = _digest({"names": names, "images": _images_digest(image_dir, names), "pycolmap": colmap.version(),
+                    "boxes": vehicle_mask.boxes_digest(layout.detections) if cfg.mask_vehicles else None,
                     "code": _code_version("aatrack_build.vehicle_mask") if cfg.mask_vehicles else None,
                     **{k: c[k] for k in FEATURE_KEYS}})
     mkey = _digest({"features": fkey, **{k: c[k] for k in MATCH_KEYS}})
@@ -241,8 +262,6 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
             masks = None
             extra = {}
             if cfg.mask_vehicles:
-                from . import vehicle_mask
-
                 masks = work / "masks"
                 boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names), vehicle_mask.Margin(), W, H)
                 extra["masked_fraction"] = vehicle_mask.write_masks(masks, names, boxes, W, H)
@@ -285,6 +304,17 @@ def _evict(cache: Path) -> None:
             remove(p)
             if prefix == "features-":
                 remove(p.with_suffix(".json"))
+
+
+def _images_digest(image_dir: Path, names: list[str]) -> str:
+    """A checksum of the frames' bytes (features depend on the pixels, not on the flight data beside them)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for n in names:
+        h.update(n.encode())
+        h.update(hashlib.sha256((image_dir / n).read_bytes()).digest())
+    return h.hexdigest()
 
 
 def _digest(obj) -> str:

@@ -144,7 +144,33 @@ def outputs(layout: Layout) -> list[Path]:
 
 
 def inputs(layout: Layout, m: mf.Manifest, cfg: Config) -> list[Path]:
-    return [Path(m.source.tracks)] if m.source.tracks else []
+    return [Path(p) for p in (m.source.tracks, m.source.target) if p]
+
+
+def target_rows(m: mf.Manifest, frames: dict) -> list[dict]:
+    """A single-object annotation (``[source] target``, one x, y, w, h line a frame from frame 1) as import rows
+    of track 1 for the selected frames; absent (NaN or empty) boxes give no row."""
+    from aatrack_core.formats import read_sot_boxes
+    from aatrack_core.vehicles import CATEGORIES
+
+    boxes = read_sot_boxes(Path(m.source.target))
+    cls = CATEGORIES.index(m.source.target_class) if m.source.target_class in CATEGORIES else 1
+    rows = []
+    for f, number in enumerate(frames["video_frame"]):
+        if number > len(boxes):
+            from aatrack_core.errors import InputError
+
+            raise InputError(m.source.target, f"{len(boxes)} boxes but the selection reaches frame {number}",
+                             record=f"line {number}", field="box")
+        b = boxes[number - 1].copy()
+        W, H = frames["width"][f], frames["height"][f]
+        if np.all(np.isfinite(b)):  # UAV123's boxes reach past the border where the target leaves the image
+            x0, y0, x1, y1 = max(b[0], 0.0), max(b[1], 0.0), min(b[0] + b[2], W), min(b[1] + b[3], H)
+            b = np.array([x0, y0, x1 - x0, y1 - y0])
+        if np.all(np.isfinite(b)) and b[2] > 0 and b[3] > 0:
+            rows.append({"line": number, "track_id": "1", "frame": str(f), "x": repr(b[0]), "y": repr(b[1]),
+                         "w": repr(b[2]), "h": repr(b[3]), "occluded": "0", "class_id": str(cls)})
+    return rows
 
 
 def import_annotations(path: Path, frames: dict, cams: "Cameras", cfg: Config) -> dict:
@@ -160,8 +186,6 @@ def import_annotations(path: Path, frames: dict, cams: "Cameras", cfg: Config) -
 
     if not path.exists():
         raise InputError(path, "track annotation file not found")
-    W, H = frames["width"][0], frames["height"][0]
-    by_name = {n: i for i, n in enumerate(frames["image_name"])}
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
         cols = set(reader.fieldnames or [])
@@ -170,11 +194,23 @@ def import_annotations(path: Path, frames: dict, cams: "Cameras", cfg: Config) -
             missing = sorted(need - cols) or ["frame or image_name"]
             raise InputError(path, f"header lacks {', '.join(missing)} (has: {', '.join(sorted(cols)) or 'nothing'})",
                              record="header")
-        raw = list(reader)
+        raw = [{**r, "line": n} for n, r in enumerate(reader, start=2)]  # line numbers as an editor shows them
+    return import_rows(path, raw, frames, cams, cfg)
+
+
+def import_rows(path: Path, raw: list[dict], frames: dict, cams: "Cameras", cfg: Config) -> dict:
+    """Annotation rows (dicts of the CSV's columns and the ``line`` they came from) -> tracks.parquet rows."""
+    from aatrack_core.errors import InputError
+
+    W, H = frames["width"][0], frames["height"][0]
+    by_name = {n: i for i, n in enumerate(frames["image_name"])}
+    cols = set().union(*(r.keys() for r in raw)) if raw else set()
     rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
                             "visible_fraction", "ground_xy", "class_id")}
     seen: dict[tuple[int, int], int] = {}
-    for n, r in enumerate(raw, start=2):  # line numbers as an editor shows them
+    for r in raw:
+        n = r["line"]
+
         def num(k, cast=float):
             try:
                 return cast(r[k])
@@ -472,15 +508,20 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     cams = Cameras(poses)
     depth = DepthMaps(layout.depth, cache_frames=4)
     W, H = frames["width"][0], frames["height"][0]
-    if m.source.tracks:
-        rows = import_annotations(Path(m.source.tracks), frames, cams, cfg)
+    if m.source.tracks or m.source.target:
+        if m.source.tracks:
+            src = Path(m.source.tracks)
+            rows = import_annotations(src, frames, cams, cfg)
+        else:
+            src = Path(m.source.target)
+            rows = import_rows(src, target_rows(m, frames), frames, cams, cfg)
         schema.write_parquet(rows, "tracks", layout.tracks)
-        report = {"imported_from": str(m.source.tracks), "moving_tracks": len(set(rows["track_id"])),
+        report = {"imported_from": str(src), "moving_tracks": len(set(rows["track_id"])),
                   "occluded_tracks": len({t for t, o in zip(rows["track_id"], rows["occluded"]) if o}),
                   "rows": len(rows["frame"]), "occluded_rows": int(sum(rows["occluded"]))}
         atomic_write_text(layout.tracks_report, json.dumps(report, indent=2))
         info(f"  imported {report['moving_tracks']} tracks ({report['occluded_tracks']} occluded at some point), "
-             f"{report['rows']} rows from {m.source.tracks}")
+             f"{report['rows']} rows from {src}")
         return layout.tracks
     groups, n_before = tracklets(cfg, layout, m, frames, det, cams, depth)
     xy = det["_xy"]

@@ -43,6 +43,17 @@ def boxes_by_frame(detections: Path, n_frames: int, margin: Margin, width: int, 
     return [B[cuts[i]:cuts[i + 1]] for i in range(n_frames)]
 
 
+def boxes_digest(detections: Path) -> str:
+    """A checksum of what the masks are made of (each box's frame and pixels), not of the file's other columns."""
+    import hashlib
+
+    d = schema.read_parquet(detections, "detections", columns=["frame", "x", "y", "w", "h"]).to_pydict()
+    h = hashlib.sha256()
+    for k in ("frame", "x", "y", "w", "h"):
+        h.update(np.asarray(d[k], np.float64).tobytes())
+    return h.hexdigest()
+
+
 def write_masks(folder: Path, names: list[str], boxes: list[np.ndarray], width: int, height: int) -> float:
     """One PNG per frame, named as COLMAP looks for it (``<image name>.png``): white where features may be
     extracted, black inside the boxes. Returns the mean fraction of masked pixels."""

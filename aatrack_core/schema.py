@@ -54,6 +54,8 @@ class Column:
     frame: str = ""
     description: str = ""
     nullable: bool = False
+    allow_nan: bool = False
+    """Float column whose NaN means 'not known' (flight data of a video without a flight log)."""
     min: float | None = None
     max: float | None = None
     exclusive_min: bool = False
@@ -171,7 +173,9 @@ def validate(table: pa.Table, schema: Schema, file="<memory>") -> None:
                 continue
             arr = vals.to_numpy(zero_copy_only=False)
             if arr.dtype.kind == "f" and np.isnan(arr).any():
-                raise SchemaError(file, "NaN values", column=c.name)
+                if not c.allow_nan:
+                    raise SchemaError(file, "NaN values", column=c.name)
+                arr = arr[~np.isnan(arr)]
             if c.min is not None:
                 low = arr <= c.min if c.exclusive_min else arr < c.min
                 if low.any():

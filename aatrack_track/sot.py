@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from aatrack_core.errors import AatrackError, InputError
+from aatrack_core.formats import read_sot_boxes as _read_boxes
 
 IMAGE_EXT = (".jpg", ".jpeg", ".png", ".bmp")
 
@@ -39,26 +40,6 @@ def layout_of(path: Path) -> str | None:
             return "lasot"
         return "got10k"
     return None
-
-
-def _read_boxes(path: Path) -> np.ndarray:
-    """One x, y, w, h box a line (commas, tabs or spaces); NaN boxes and VOT's one-number lines are empty."""
-    rows = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        parts = [t for t in re.split(r"[,\s]+", line.strip()) if t]
-        if len(parts) == 1:
-            parts = ["nan"] * 4  # a VOT special region (0: no target)
-        if len(parts) != 4:
-            raise InputError(path, f"expected 4 numbers x, y, w, h, got {len(parts)}", record=n, field="box")
-        try:
-            rows.append([float(t) for t in parts])
-        except ValueError:
-            raise InputError(path, f"not a number: {line.strip()!r}", record=n, field="box") from None
-    if not rows:
-        raise InputError(path, "no boxes")
-    return np.array(rows, float)
 
 
 def _read_flags(path: Path, n: int) -> np.ndarray:

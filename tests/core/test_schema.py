@@ -9,7 +9,8 @@ from aatrack_core.errors import SchemaError
 
 def _dets(n=3):
     return {"det_id": np.arange(n, dtype=np.int32), "frame": [0] * n, "class_id": [1] * n, "class_name": ["Car"] * n,
-            "x": [1.0] * n, "y": [2.0] * n, "w": [3.0] * n, "h": [4.0] * n}
+            "x": [1.0] * n, "y": [2.0] * n, "w": [3.0] * n, "h": [4.0] * n,
+            "hint_id": np.full(n, -1, np.int32)}
 
 
 def test_every_schema_loads_and_documents_units():
@@ -48,7 +49,7 @@ def test_reader_names_file_and_column(tmp_path):
     t = schema.to_table(_dets(), schema.load("detections"))
     t = t.set_column(t.schema.get_field_index("x"), "x", t.column("x").cast(pa.float64()))
     pq.write_table(t, tmp_path / "bad.parquet")
-    with pytest.raises(SchemaError, match=r"bad.parquet: column 'x': has type double, schema detections/1 says float32"):
+    with pytest.raises(SchemaError, match=r"bad.parquet: column 'x': has type double, schema detections/2 says float32"):
         schema.read_parquet(tmp_path / "bad.parquet", "detections")
 
 
