@@ -168,8 +168,8 @@ def target_rows(m: mf.Manifest, frames: dict) -> list[dict]:
             x0, y0, x1, y1 = max(b[0], 0.0), max(b[1], 0.0), min(b[0] + b[2], W), min(b[1] + b[3], H)
             b = np.array([x0, y0, x1 - x0, y1 - y0])
         if np.all(np.isfinite(b)) and b[2] > 0 and b[3] > 0:
-            rows.append({"line": number, "track_id": "1", "frame": str(f), "x": repr(b[0]), "y": repr(b[1]),
-                         "w": repr(b[2]), "h": repr(b[3]), "occluded": "0", "class_id": str(cls)})
+            rows.append({"line": number, "track_id": "1", "frame": str(f), "x": str(float(b[0])), "y": str(float(b[1])),
+                         "w": str(float(b[2])), "h": str(float(b[3])), "occluded": "0", "class_id": str(cls)})
     return rows
 
 
