@@ -301,7 +301,8 @@ def _evict(cache: Path) -> None:
     for prefix in ("features-", "matches-"):
         dbs = sorted(cache.glob(f"{prefix}*.db"), key=lambda p: p.stat().st_mtime, reverse=True)
         for p in dbs[CACHE_KEEP:]:
-            remove(p)
+            for side in (p, Path(f"{p}-wal"), Path(f"{p}-shm")):  # SQLite's journal files beside it
+                remove(side)
             if prefix == "features-":
                 remove(p.with_suffix(".json"))
 
