@@ -64,6 +64,13 @@ class Config:
     min_gps_spread_m: float = 30.0
     """The GPS track gives the scale (when no altitude does) only when its positions spread this far (RMS about
     their mean): GPS errs by a few metres, so a shorter track's length is mostly that error."""
+    max_vehicle_spread_pct: float = 25.0
+    """... and only when their scales agree: the quartiles' half spread at most this percentage of the median. A
+    class's vehicles differ in size by about ±10 %; on 26 generated sequences the spread was 3-9 %. Boxes that
+    disagree by more fit a ground the vehicles are not on (on UAV123 truck4, one plane for a long road: ±1027 %)."""
+    max_cameras_below: float = 0.01
+    """Fail when more than this fraction of the registered cameras lie below the ground plane: a camera under the
+    ground means one plane does not describe the scene (or the model is bent)."""
     min_vehicle_boxes: int = 30
     """The vehicles' sizes give the scale (when no flight data does) only from at least this many boxes: one box's
     scale errs by about 5 % (the quartiles' spread on generated sequences), and the median of 30 by about 1 %."""
@@ -186,6 +193,11 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
     # metric scale: reported altitude vs height above the plane, else the GPS track, else the vehicles' sizes
     hc = C @ plane[:3] + plane[3]
+    if (hc <= 0).mean() > cfg.max_cameras_below:
+        raise StageError(f"{int((hc <= 0).sum())} of {len(hc)} cameras lie below the ground plane (heights "
+                         f"{np.percentile(hc, 5) / h_med:+.2f} to {np.percentile(hc, 95) / h_med:+.2f} of the median, "
+                         f"5th-95th percentile; plane inliers {100 * ratio:.1f} %): one plane does not describe this "
+                         f"ground, or the model is bent (check the focal length in sfm/report.json)")
     alt = np.array(frames["altitude_m"], float)[reg]
     good = np.isfinite(alt) & (alt > 1.0) & (hc > 0)
     s_alt = float(np.median(alt[good] / hc[good])) if good.sum() >= 3 else float("nan")
@@ -212,6 +224,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     elif np.isfinite(scale_gps):
         s, source = scale_gps, "gps"
     elif veh["boxes"] >= cfg.min_vehicle_boxes:
+        if not veh["iqr_pct"] <= cfg.max_vehicle_spread_pct:
+            raise StageError(f"the vehicles' sizes give no consistent scale: their {veh['boxes']} boxes' scales "
+                             f"spread ±{veh['iqr_pct']:.0f} % (quartiles; > {cfg.max_vehicle_spread_pct:g} %): the "
+                             f"vehicles are not on the fitted ground; give a flight log with altitude")
         s, source = veh["scale"], "vehicles"
     else:
         raise StageError(f"{layout.frames}: nothing gives the scene metric scale: no altitude, a GPS track shorter "
