@@ -118,6 +118,7 @@ def match_exhaustive(db: Path, threads: int) -> None:
 class MapOptions:
     threads: int = 2
     refine_focal: bool = False
+    refine_extra: bool = False
     refine_principal_point: bool = False
     seed: int = 0
     global_ba_ratio: float = 1.1
@@ -135,7 +136,7 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
         o.num_threads = opt.threads
         o.ba_refine_focal_length = opt.refine_focal
         o.ba_refine_principal_point = opt.refine_principal_point
-        o.ba_refine_extra_params = False
+        o.ba_refine_extra_params = opt.refine_extra
         o.random_seed = opt.seed
         o.ba_global_frames_ratio = opt.global_ba_ratio
         o.ba_global_points_ratio = opt.global_ba_ratio

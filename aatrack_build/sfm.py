@@ -54,6 +54,10 @@ class Config:
     the weakly constrained direction of a nearly flat scene, not the lens. On two forward flights of the sweep
     (seeds 5102, 5103) the refined focal length ended 12 % and 8 % off the truth with priors 2.8 % and 2.7 % off
     (the altitude scale then erred by 3.3 % and 6.2 %, the GPS scale by 0.2 % and 0.3 %)."""
+    refine_distortion: bool = True
+    """Refine the camera model's radial term(s) (SIMPLE_RADIAL's k) with the focal length, from 0: a drone's wide
+    lens bends straight lines by a few pixels at the image's edge, and an unmodelled distortion bends the model.
+    Ignored for the pinhole models, which have none."""
     max_features: int = 1600
     """SIFT features per image."""
     first_octave: int = 0
@@ -337,7 +341,8 @@ def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, n: int, refine_foca
     bar = iter(progress(range(n), "sfm: registering frames"))
     next(bar, None)
     models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
-        threads=cfg.map_threads, refine_focal=refine_focal, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
+        threads=cfg.map_threads, refine_focal=refine_focal, refine_extra=refine_focal and cfg.refine_distortion,
+        seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
         init_min_tri_angle_deg=cfg.init_min_tri_angle_deg, global_ba_function_tolerance=cfg.global_ba_function_tolerance,
         global_ba_iterations=cfg.global_ba_iterations, global_ba_refinements=cfg.global_ba_refinements,
         ignore_redundant_points=cfg.ignore_redundant_points), on_image=lambda: next(bar, None))
