@@ -54,6 +54,11 @@ class Config:
     the weakly constrained direction of a nearly flat scene, not the lens. On two forward flights of the sweep
     (seeds 5102, 5103) the refined focal length ended 12 % and 8 % off the truth with priors 2.8 % and 2.7 % off
     (the altitude scale then erred by 3.3 % and 6.2 %, the GPS scale by 0.2 % and 0.3 %)."""
+    max_focal_change_default: float = 0.45
+    """The same bound when nothing states the lens (the prior is ``default_hfov_deg``): drone cameras span about
+    60-100 degrees, a focal length 0.7-1.45 times the default's, so only a move beyond that is the flat scene's
+    freedom. On UAV123 truck4 (no stated lens) the refinement moved the focal length by -24.9 % (pinhole) and
+    -23.6 % (one radial term) from the default prior, and the fixed default put half the cameras under the ground."""
     refine_distortion: bool = True
     """Refine the camera model's radial term(s) (SIMPLE_RADIAL's k) with the focal length, from 0: a drone's wide
     lens bends straight lines by a few pixels at the image's edge, and an unmodelled distortion bends the model.
@@ -153,12 +158,13 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         models = _map(cfg, db, image_dir, work / "maps", len(names), cfg.refine_focal)
         rejected = None
         rec0, _ = colmap.largest(models)
+        bound = cfg.max_focal_change_default if hfov_source == "default" else cfg.max_focal_change
         if cfg.refine_focal and rec0 is not None:
             change = float(next(iter(rec0.cameras.values())).params[0]) / prior - 1
-            if abs(change) > cfg.max_focal_change:
+            if abs(change) > bound:
                 rejected = 100 * change
-                info(f"  sfm: the refined focal length moved {rejected:+.1f} % from the prior (more than "
-                     f"{100 * cfg.max_focal_change:.0f} %): mapping again with it fixed")
+                info(f"  sfm: the refined focal length moved {rejected:+.1f} % from the {hfov_source} prior (more "
+                     f"than {100 * bound:.0f} %): mapping again with it fixed")
                 models = _map(cfg, db, image_dir, work / "maps", len(names), False)
         timing["map_s"] = time.time() - t0
 
