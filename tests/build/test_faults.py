@@ -1,6 +1,7 @@
 """A build survives SIGKILL, skips what is fresh, reruns exactly what a change touches, and never uses a damaged artifact."""
 
 import dataclasses
+import math
 import json
 import os
 import shutil
@@ -136,3 +137,27 @@ def test_a_damaged_artifact_is_detected_and_rebuilt_never_used(tiny_build, tmp_p
     res = {s.stage: s.status for s in p.run(until="check")}
     assert res["depth"] == "built" and res["sfm"] == "skipped"
     assert sha256_file(f) == reference["depth/000010.npz"]
+
+
+def test_a_refined_focal_length_is_bounded_by_what_states_the_prior(tiny_build, tmp_path):
+    """tiny's camera has a 79.6 degree field of view. A prior of 70 degrees (a focal length 20 % too long) that
+    the manifest states is the lens's word: a refinement that moves it by more than 5 % is rejected and the model
+    mapped again with it fixed. The same prior as the default (nothing states the lens) is refined freely, and the
+    estimate lands near the truth (measured: 0.55 % off; the test allows 2 %)."""
+    _copy(tiny_build, tmp_path)
+    m = tiny_build.manifest
+    truth = 240 / math.tan(math.radians(79.6 / 2))
+
+    def sfm(extra: dict) -> dict:
+        stages = {k: dict(v) for k, v in m.stages.items()}
+        stages["sfm"] = {**stages.get("sfm", {}), **extra}
+        p = Pipeline(dataclasses.replace(m, stages=stages), tmp_path)
+        p.run(until="sfm")
+        return json.loads((p.layout.sfm / "report.json").read_text())
+
+    stated = sfm({"hfov_deg": 70.0})
+    assert stated["focal_prior_source"] == "manifest" and stated["focal_refinement_rejected_pct"] is not None
+    assert stated["camera"]["params"][0] == pytest.approx(stated["focal_prior_px"])
+    default = sfm({"default_hfov_deg": 70.0})
+    assert default["focal_prior_source"] == "default" and default["focal_refinement_rejected_pct"] is None
+    assert abs(default["camera"]["params"][0] / truth - 1) < 0.02
