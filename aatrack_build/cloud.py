@@ -197,7 +197,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         raise StageError(f"{int((hc <= 0).sum())} of {len(hc)} cameras lie below the ground plane (heights "
                          f"{np.percentile(hc, 5) / h_med:+.2f} to {np.percentile(hc, 95) / h_med:+.2f} of the median, "
                          f"5th-95th percentile; plane inliers {100 * ratio:.1f} %): one plane does not describe this "
-                         f"ground, or the model is bent (check the focal length in sfm/report.json)")
+                         f"ground, or the model is bent (sfm/report.json: the focal length, and horizon_tilt_rms_deg, a "
+                         f"degree or less for a level gimbal camera)")
     alt = np.array(frames["altitude_m"], float)[reg]
     good = np.isfinite(alt) & (alt > 1.0) & (hc > 0)
     s_alt = float(np.median(alt[good] / hc[good])) if good.sum() >= 3 else float("nan")
