@@ -75,6 +75,24 @@ def set_camera(db: Path, camera_model: str, camera_params: list[float]) -> None:
         d.update_camera(cam)
 
 
+def set_pose_priors(db: Path, positions: dict[str, np.ndarray], sigma: np.ndarray) -> int:
+    """Replace the database's pose priors: per image name a position (metres, any Cartesian frame, e.g. east, north,
+    altitude) with the diagonal standard deviations ``sigma`` (3,). Returns how many were written."""
+    cov = np.diag(np.asarray(sigma, float) ** 2)
+    n = 0
+    with pycolmap.Database.open(str(db)) as d:
+        d.clear_pose_priors()
+        for im in d.read_all_images():
+            X = positions.get(im.name)
+            if X is None or not np.all(np.isfinite(X)):
+                continue
+            d.write_pose_prior(pycolmap.PosePrior(
+                corr_data_id=im.data_id, position=np.asarray(X, float), position_covariance=cov,
+                coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
+            n += 1
+    return n
+
+
 def clear_matches(db: Path) -> None:
     with pycolmap.Database.open(str(db)) as d:
         d.clear_matches()
@@ -119,6 +137,7 @@ class MapOptions:
     threads: int = 2
     refine_focal: bool = False
     refine_extra: bool = False
+    prior_position: bool = False
     refine_principal_point: bool = False
     seed: int = 0
     global_ba_ratio: float = 1.1
@@ -137,6 +156,8 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
         o.ba_refine_focal_length = opt.refine_focal
         o.ba_refine_principal_point = opt.refine_principal_point
         o.ba_refine_extra_params = opt.refine_extra
+        o.use_prior_position = opt.prior_position
+        o.use_robust_loss_on_prior_position = True
         o.random_seed = opt.seed
         o.ba_global_frames_ratio = opt.global_ba_ratio
         o.ba_global_points_ratio = opt.global_ba_ratio

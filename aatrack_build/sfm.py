@@ -63,6 +63,13 @@ class Config:
     """Refine the camera model's radial term(s) (SIMPLE_RADIAL's k) with the focal length, from 0: a drone's wide
     lens bends straight lines by a few pixels at the image's edge, and an unmodelled distortion bends the model.
     Ignored for the pinhole models, which have none."""
+    pose_priors: bool = False
+    """Give the mapper the frames' GPS and altitude as position priors (COLMAP's pose-prior bundle adjustment), so
+    a long flight does not drift or bend; frames without both are mapped without one."""
+    gps_sigma_m: float = 3.0
+    """Standard deviation of a GPS position across the ground: consumer receivers err by 2-5 m."""
+    altitude_sigma_m: float = 1.0
+    """Standard deviation of the reported altitude: a barometer drifts by about a metre over a flight."""
     max_features: int = 1600
     """SIFT features per image."""
     first_octave: int = 0
@@ -153,6 +160,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
     with colmap.log_to(log):
         colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H, hfov))
+        n_priors = colmap.set_pose_priors(db, _prior_positions(frames) if cfg.pose_priors else {},
+                                          np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m]))
         t0 = time.time()
         prior = camera_params(cfg, W, H, hfov)[0]
         models = _map(cfg, db, image_dir, work / "maps", len(names), cfg.refine_focal)
@@ -187,7 +196,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "focal_change_pct": 100 * (float(next(iter(rec.cameras.values())).params[0]) / prior - 1),
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
-        "horizon_tilt_rms_deg": horizon_tilt(ps),
+        "horizon_tilt_rms_deg": horizon_tilt(ps), "pose_priors": n_priors,
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
     reused = timing.pop("reused", [])
@@ -349,13 +358,25 @@ def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, n: int, refine_foca
     next(bar, None)
     models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
         threads=cfg.map_threads, refine_focal=refine_focal, refine_extra=refine_focal and cfg.refine_distortion,
-        seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
+        prior_position=cfg.pose_priors, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
         init_min_tri_angle_deg=cfg.init_min_tri_angle_deg, global_ba_function_tolerance=cfg.global_ba_function_tolerance,
         global_ba_iterations=cfg.global_ba_iterations, global_ba_refinements=cfg.global_ba_refinements,
         ignore_redundant_points=cfg.ignore_redundant_points), on_image=lambda: next(bar, None))
     for _ in bar:
         pass
     return models
+
+
+def _prior_positions(frames: dict) -> dict[str, np.ndarray]:
+    """Per frame with GPS and altitude its east, north, altitude in metres about the flight's mean position."""
+    from .cloud import enu
+
+    lat, lon, alt = (np.asarray(frames[k], float) for k in ("latitude", "longitude", "altitude_m"))
+    ok = np.isfinite(lat) & np.isfinite(lon) & np.isfinite(alt)
+    if not ok.any():
+        return {}
+    en = enu(lat, lon, float(np.mean(lat[ok])), float(np.mean(lon[ok])))
+    return {n: np.r_[en[i], alt[i]] for i, n in enumerate(frames["image_name"]) if ok[i]}
 
 
 def horizon_tilt(ps: dict) -> float:
