@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from aatrack_build.pipeline import Pipeline
@@ -161,3 +162,28 @@ def test_a_refined_focal_length_is_bounded_by_what_states_the_prior(tiny_build, 
     default = sfm({"default_hfov_deg": 70.0})
     assert default["focal_prior_source"] == "default" and default["focal_refinement_rejected_pct"] is None
     assert abs(default["camera"]["params"][0] / truth - 1) < 0.02
+
+
+def test_pose_priors_put_the_model_in_the_flight_log_s_metres(tiny_build, tmp_path):
+    """With ``pose_priors`` the mapper adjusts against the GPS and altitude, so its model lies in their east,
+    north, altitude metres: the camera centres land within the log's noise (tiny's GPS errs by about 1 m) of the
+    positions it was given (measured: 0.33 m RMS; the test allows 2 m). Without priors the model's units are arbitrary and a rigid fit cannot match them."""
+    from aatrack_build.sfm import _prior_positions
+    from aatrack_core import schema
+
+    _copy(tiny_build, tmp_path)
+    m = tiny_build.manifest
+    stages = {k: dict(v) for k, v in m.stages.items()}
+    stages["sfm"] = {**stages.get("sfm", {}), "pose_priors": True}
+    p = Pipeline(dataclasses.replace(m, stages=stages), tmp_path)
+    p.run(until="sfm")
+    assert json.loads((p.layout.sfm / "report.json").read_text())["pose_priors"] == 40
+    frames = schema.read_parquet(p.layout.frames, "frames").to_pydict()
+    prior = _prior_positions(frames)
+    poses = schema.read_parquet(p.layout.poses_sfm, "poses").to_pydict()
+    C = np.array(poses["centre"])
+    P = np.array([prior[n] for n in poses["image_name"]])
+    rms = float(np.sqrt(np.mean(np.sum((C - P) ** 2, 1))))
+    assert rms < 2.0, rms
+    C0 = np.array(schema.read_parquet(tiny_build.layout.poses_sfm, "poses").to_pydict()["centre"])
+    assert float(np.sqrt(np.mean(np.sum((C0 - P) ** 2, 1)))) > 5 * rms
