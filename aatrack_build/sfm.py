@@ -65,7 +65,10 @@ class Config:
     Ignored for the pinhole models, which have none."""
     pose_priors: bool = False
     """Give the mapper the frames' GPS and altitude as position priors (COLMAP's pose-prior bundle adjustment), so
-    a long flight does not drift or bend; frames without both are mapped without one."""
+    a long flight does not drift or bend; frames without both are mapped without one. Off: on the two hovers with
+    the sweep's worst ground normals it did not pay (camera error % of path / scale error % / normal degrees,
+    without -> with: 5003 0.115 / -0.39 / 3.88 -> 0.172 / -0.43 / 4.44; 5204 0.504 / 19.6 / 3.30 -> 0.165 / 21.3 /
+    3.82): their misses come from the ground plane, not the poses. Not yet measured on a long forward flight."""
     gps_sigma_m: float = 3.0
     """Standard deviation of a GPS position across the ground: consumer receivers err by 2-5 m."""
     altitude_sigma_m: float = 1.0
