@@ -68,6 +68,16 @@ class Config:
     """... and only when their scales agree: the quartiles' half spread at most this percentage of the median. A
     class's vehicles differ in size by about ±10 %; on 26 generated sequences the spread was 3-9 %. Boxes that
     disagree by more fit a ground the vehicles are not on (on UAV123 truck4, one plane for a long road: ±1027 %)."""
+    level_horizon: bool = True
+    """Take the cameras' level horizon into the ground's normal: a drone's gimbal keeps each frame's x axis
+    horizontal, so every x axis is perpendicular to up. Where the frames' headings vary (an orbit, a turning hover)
+    that pins the normal in the directions the plane fit leaves loose (a hover's short baseline triangulates the
+    ground metres deep); where they do not it adds nothing and the plane decides (see ``fuse_level_horizon``)."""
+    horizon_roll_sigma_deg: float = 0.5
+    """How level a gimbal holds the horizon (one sigma of each frame's roll), the weight of the x-axis constraint.
+    Chosen on the sweep's tune half among 0.5, 1 and 2 degrees (normal misses over 1 degree on the tune half 1, 2
+    and 2; on the held-out half 1, 1 and 2; without the constraint 3 and 3). The generator rolls its cameras by up to
+    1.4 degrees."""
     max_cameras_below: float = 0.01
     """Fail when more than this fraction of the registered cameras lie below the ground plane: a camera under the
     ground means one plane does not describe the scene (or the model is bent)."""
@@ -173,6 +183,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if use.sum() >= 10:
         p2 = refine_weighted(xyz[live][use], noise[live][use])
         plane = p2 if p2[:3] @ plane[:3] > 0 else -p2
+    if cfg.level_horizon and use.sum() >= 10:
+        plane = fuse_level_horizon(plane, xyz[live][use], noise[live][use], poses, cfg.horizon_roll_sigma_deg)
     inlier = np.zeros(len(xyz), bool)
     inlier[np.flatnonzero(live)[inl_live]] = True
     ratio = float(inl_live.mean())
@@ -305,6 +317,28 @@ def point_noise(obs: dict, pts: dict, poses: dict, xyz: np.ndarray) -> np.ndarra
     Z = 0.5 * (np.linalg.norm(xyz[ok] - C[a], axis=1) + np.linalg.norm(xyz[ok] - C[b], axis=1))
     out[ok] = Z ** 2 * np.maximum(pts["error"][ok], 0.3) / (f * np.maximum(B, 1e-9))
     return out
+
+
+def fuse_level_horizon(plane: np.ndarray, xyz: np.ndarray, noise: np.ndarray, poses: dict,
+                       roll_sigma_deg: float) -> np.ndarray:
+    """The ground plane with its normal fused with the cameras' level horizon.
+
+    Each registered frame's x axis x_i is perpendicular to up up to its roll, so it contributes x_i x_iᵀ / σ² to
+    the normal's information; the plane's inliers contribute their spread across the normal weighted by
+    1 / noise² (the least-squares plane's information about its tilt). The fused normal solves
+    (A_horizon + A_plane) u = A_plane n, and the plane keeps its point (the inliers' weighted centroid)."""
+    n = plane[:3] / np.linalg.norm(plane[:3])
+    w = 1.0 / np.maximum(noise, 1e-9) ** 2
+    c = (w[:, None] * xyz).sum(0) / w.sum()
+    D = (xyz - c) @ (np.eye(3) - np.outer(n, n))
+    A_plane = (w[:, None] * D).T @ D
+    X = np.array([qvec_to_rotmat(q)[0] for q, r in zip(poses["qvec"], poses["registered"]) if r])
+    A_horizon = X.T @ X / np.radians(roll_sigma_deg) ** 2
+    u = np.linalg.solve(A_horizon + A_plane + 1e-12 * np.trace(A_plane) * np.eye(3), A_plane @ n)
+    u /= np.linalg.norm(u)
+    if u @ n < 0:
+        u = -u
+    return np.r_[u, -u @ c]
 
 
 def refine_weighted(xyz: np.ndarray, noise: np.ndarray) -> np.ndarray:
