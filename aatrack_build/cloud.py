@@ -75,9 +75,10 @@ class Config:
     ground metres deep); where they do not it adds nothing and the plane decides (see ``fuse_level_horizon``)."""
     horizon_roll_sigma_deg: float = 0.5
     """How level a gimbal holds the horizon (one sigma of each frame's roll), the weight of the x-axis constraint.
-    Chosen on the sweep's tune half among 0.5, 1 and 2 degrees (normal misses over 1 degree on the tune half 1, 2
-    and 2; on the held-out half 1, 1 and 2; without the constraint 3 and 3). The generator rolls its cameras by up to
-    1.4 degrees."""
+    Chosen on the sweep's tune half (even seeds) among 0.5, 1 and 2 degrees: ground-normal misses over 1 degree 1, 2
+    and 2 of 12 there, and 0, 2 and 2 of 12 on the held-out half (without the constraint 3 and 3; worst 4.10 ->
+    3.07 degrees, median of the 26 generated sequences 0.36 -> 0.28). The generator rolls its cameras by up to 1.4
+    degrees."""
     max_cameras_below: float = 0.01
     """Fail when more than this fraction of the registered cameras lie below the ground plane: a camera under the
     ground means one plane does not describe the scene (or the model is bent)."""
@@ -325,19 +326,21 @@ def fuse_level_horizon(plane: np.ndarray, xyz: np.ndarray, noise: np.ndarray, po
 
     Each registered frame's x axis x_i is perpendicular to up up to its roll, so it contributes x_i x_iᵀ / σ² to
     the normal's information; the plane's inliers contribute their spread across the normal weighted by
-    1 / noise² (the least-squares plane's information about its tilt). The fused normal solves
-    (A_horizon + A_plane) u = A_plane n, and the plane keeps its point (the inliers' weighted centroid)."""
+    1 / noise² (the least-squares plane's information about its tilt). The fused normal minimises the sum of
+    both quadratic forms over tilts of the plane's normal, and the plane keeps its point (the inliers' weighted
+    centroid)."""
     n = plane[:3] / np.linalg.norm(plane[:3])
     w = 1.0 / np.maximum(noise, 1e-9) ** 2
     c = (w[:, None] * xyz).sum(0) / w.sum()
-    D = (xyz - c) @ (np.eye(3) - np.outer(n, n))
-    A_plane = (w[:, None] * D).T @ D
+    T = np.linalg.svd(np.eye(3) - np.outer(n, n))[0][:, :2]  # the plane's tangent directions
+    D = (xyz - c) @ T
+    A_plane = (w[:, None] * D).T @ D  # information about the normal's tilt, in the tangent basis
     X = np.array([qvec_to_rotmat(q)[0] for q, r in zip(poses["qvec"], poses["registered"]) if r])
     A_horizon = X.T @ X / np.radians(roll_sigma_deg) ** 2
-    u = np.linalg.solve(A_horizon + A_plane + 1e-12 * np.trace(A_plane) * np.eye(3), A_plane @ n)
+    # u = n + T d minimises d' A_plane d + (n + T d)' A_horizon (n + T d)
+    d = np.linalg.solve(A_plane + T.T @ A_horizon @ T, -T.T @ A_horizon @ n)
+    u = n + T @ d
     u /= np.linalg.norm(u)
-    if u @ n < 0:
-        u = -u
     return np.r_[u, -u @ c]
 
 

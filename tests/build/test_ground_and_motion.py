@@ -29,6 +29,43 @@ def test_weighted_refinement_trusts_the_well_triangulated_points():
     assert np.rad2deg(np.arccos(abs(plane[2]))) < 0.5
 
 
+def _level_cameras(yaws_deg, roll_deg=0.0, pitch_deg=60.0):
+    """Poses (qvec) of cameras looking down at pitch below the horizon, their x axes level but for roll."""
+    from aatrack_core.geometry import rotmat_to_qvec
+
+    q = []
+    p, r = np.radians(pitch_deg), np.radians(roll_deg)
+    for y in np.radians(yaws_deg):
+        f = np.array([np.cos(y), np.sin(y), 0.0])
+        x = np.array([np.sin(y), -np.cos(y), 0.0])
+        z = np.cos(p) * f - np.sin(p) * np.array([0.0, 0.0, 1.0])
+        yy = np.cross(z, x)
+        x, yy = np.cos(r) * x + np.sin(r) * yy, -np.sin(r) * x + np.cos(r) * yy
+        q.append(rotmat_to_qvec(np.stack([x, yy, z])))  # world -> camera: rows are the camera's axes
+    return {"qvec": q, "registered": [True] * len(q)}
+
+
+def test_the_level_horizon_pins_a_hovering_drone_s_ground_normal():
+    """A hover's ground points are triangulated metres deep: their plane tilts by degrees. Cameras turning through
+    90 degrees with level horizons (roll 0.3 degrees) pin up; cameras that keep one heading pin only the tilt
+    about the axis they look along, and the tilt about their x axis stays the plane's."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-20, 20, (400, 2))
+    xyz = np.c_[xy, 0.05 * xy[:, 0] + rng.normal(0, 0.5, 400)]  # a plane tilted 2.9 degrees about y, and noise
+    noise = np.full(400, 3.0)  # what the points' rays say of their depth: a hover's short baseline
+    plane = cloud.refine_weighted(xyz, noise)
+    plane = plane if plane[2] > 0 else -plane
+    tilt = lambda p: np.degrees(np.arccos(abs(p[2]) / np.linalg.norm(p[:3])))
+    assert tilt(plane) > 2.0
+    turning = _level_cameras(np.linspace(0, 90, 40), roll_deg=0.3)
+    fused = cloud.fuse_level_horizon(plane, xyz, noise, turning, 0.5)
+    assert tilt(fused) < 0.5
+    across = _level_cameras(np.full(40, 90.0))  # x axes along world x: the tilt about y is seen
+    assert tilt(cloud.fuse_level_horizon(plane, xyz, noise, across, 0.5)) < 0.5
+    along = _level_cameras(np.zeros(40))  # x axes along world y: the tilt about y is not seen
+    assert abs(tilt(cloud.fuse_level_horizon(plane, xyz, noise, along, 0.5)) - tilt(plane)) < 0.2
+
+
 def test_a_parked_cars_jittered_boxes_do_not_make_it_move():
     cfg = tracks.Config()
     rng = np.random.default_rng(2)
