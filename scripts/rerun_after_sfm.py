@@ -4,7 +4,7 @@ without mapping again (the SfM stage's outputs do not depend on the later stages
 
     python scripts/rerun_after_sfm.py OUT BUILD_DIR MANIFEST [BUILD_DIR MANIFEST ...]
 
-e.g. ``python scripts/rerun_after_sfm.py /tmp/rerun build/sweep_5003 build/sweep/manifests/sweep_5003.toml``.
+e.g. ``python scripts/rerun_after_sfm.py build/rerun build/sweep_5003 build/sweep/manifests/sweep_5003.toml``.
 A build made before detections carried ``hint_id`` gets the column (-1) in its copy.
 """
 
