@@ -68,7 +68,9 @@ class Config:
     a long flight does not drift or bend; frames without both are mapped without one. Off: on the two hovers with
     the sweep's worst ground normals it did not pay (camera error % of path / scale error % / normal degrees,
     without -> with: 5003 0.115 / -0.39 / 3.88 -> 0.172 / -0.43 / 4.44; 5204 0.504 / 19.6 / 3.30 -> 0.165 / 21.3 /
-    3.82): their misses come from the ground plane, not the poses. Not yet measured on a long forward flight."""
+    3.82): their misses come from the ground plane, not the poses; on two 200-frame forward passes it changed the
+    camera error by under 0.01 % of the path (5102 0.111 -> 0.107, 5007 0.063 -> 0.058) and 5007's normal by
+    +0.13 degrees. Not measured on a flight long enough to drift."""
     gps_sigma_m: float = 3.0
     """Standard deviation of a GPS position across the ground: consumer receivers err by 2-5 m."""
     altitude_sigma_m: float = 1.0
