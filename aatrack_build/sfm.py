@@ -282,7 +282,7 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
         if not mdb.exists() and not fdb.exists():
             t0 = time.time()
             tmp = cache / f".features-{fkey}.db.tmp"
-            remove(tmp)
+            _remove_db(tmp)
             params = camera_params(cfg, W, H)
             masks = None
             extra = {}
@@ -307,6 +307,7 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
         if not mdb.exists():
             t0 = time.time()
             tmp = cache / f".matches-{fkey}-{mkey}.db.tmp"
+            _remove_db(tmp)  # a killed run's database and its journal: SQLite would replay that journal on the copy
             shutil.copyfile(fdb, tmp)
             colmap.clear_matches(tmp)
             info("  sfm: sequential matching ...")
@@ -326,8 +327,7 @@ def _evict(cache: Path) -> None:
     for prefix in ("features-", "matches-"):
         dbs = sorted(cache.glob(f"{prefix}*.db"), key=lambda p: p.stat().st_mtime, reverse=True)
         for p in dbs[CACHE_KEEP:]:
-            for side in (p, Path(f"{p}-wal"), Path(f"{p}-shm")):  # SQLite's journal files beside it
-                remove(side)
+            _remove_db(p)
             if prefix == "features-":
                 remove(p.with_suffix(".json"))
 
@@ -341,6 +341,12 @@ def _images_digest(image_dir: Path, names: list[str]) -> str:
         h.update(n.encode())
         h.update(hashlib.sha256((image_dir / n).read_bytes()).digest())
     return h.hexdigest()
+
+
+def _remove_db(path: Path) -> None:
+    """Remove an SQLite database and the journal files beside it."""
+    for p in (path, Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
+        remove(p)
 
 
 def _digest(obj) -> str:
