@@ -163,7 +163,7 @@ def detections(m: mf.Manifest, frames: list[Frame], total: int) -> dict[str, np.
         ok = np.all(np.isfinite(boxes), 1) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)
         n = np.flatnonzero(ok)
         d = {"frame": n + 1, "hint_id": np.zeros(len(n), int), "x": boxes[n, 0], "y": boxes[n, 1],
-             "w": boxes[n, 2], "h": boxes[n, 3], "class_id": np.full(len(n), _category(s.target, s.target_class)),
+             "w": boxes[n, 2], "h": boxes[n, 3], "class_id": np.full(len(n), category_index(s.target, s.target_class)),
              "line": n + 1}
         path = Path(s.target)
     else:
@@ -199,7 +199,7 @@ def _det_table(keep: list[int], d: dict, W: int, H: int, path: Path | None, inde
     return out
 
 
-def _category(path, name: str) -> int:
+def category_index(path, name: str) -> int:
     if name not in CATEGORIES:
         raise InputError(path, f"class {name!r} is not one of {CATEGORIES}", field="target_class")
     return CATEGORIES.index(name)

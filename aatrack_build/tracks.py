@@ -150,16 +150,16 @@ def inputs(layout: Layout, m: mf.Manifest, cfg: Config) -> list[Path]:
 def target_rows(m: mf.Manifest, frames: dict) -> list[dict]:
     """A single-object annotation (``[source] target``, one x, y, w, h line a frame from frame 1) as import rows
     of track 1 for the selected frames; absent (NaN or empty) boxes give no row."""
+    from aatrack_core.errors import InputError
     from aatrack_core.formats import read_sot_boxes
-    from aatrack_core.vehicles import CATEGORIES
+
+    from .sources import category_index
 
     boxes = read_sot_boxes(Path(m.source.target))
-    cls = CATEGORIES.index(m.source.target_class) if m.source.target_class in CATEGORIES else 1
+    cls = category_index(m.source.target, m.source.target_class)
     rows = []
     for f, number in enumerate(frames["video_frame"]):
         if number > len(boxes):
-            from aatrack_core.errors import InputError
-
             raise InputError(m.source.target, f"{len(boxes)} boxes but the selection reaches frame {number}",
                              record=f"line {number}", field="box")
         b = boxes[number - 1].copy()

@@ -45,10 +45,10 @@ class Source:
     """video: keep about this many frames a second (the first frame at or after each tick of 1/rate from the first
     frame); 0 = every stride-th frame. The kept rate must equal the manifest's sample_rate_hz."""
     detections: Path | None = None
-    """frames and video: the detection boxes, in AU-AIR JSON (boxes by image_name), MOTChallenge det.txt/gt.txt
-    or VisDrone-MOT text; none = the target's boxes (``target``) or no boxes at all."""
+    """frames and video: the detection boxes, in MOTChallenge det.txt/gt.txt or VisDrone-MOT text (AU-AIR JSON
+    is kind = 'auair'); none = the target's boxes (``target``) or no boxes at all."""
     detections_format: str = "auto"
-    """'auair', 'mot', 'visdrone', or 'auto' (a .json file is AU-AIR; a file named det.txt or gt.txt is MOT)."""
+    """'mot', 'visdrone', or 'auto' (a file named det.txt or gt.txt is MOT)."""
     detection_class: str = "Car"
     """The AU-AIR category of boxes whose file gives no class (MOTChallenge det.txt)."""
     target: Path | None = None
@@ -146,8 +146,9 @@ def load(name_or_path: str) -> Manifest:
     for k in need:
         if k not in src:
             raise ConfigError(f"{path}: [source] '{k}' is required for kind = '{src['kind']}'")
-    if src.get("detections_format", "auto") not in ("auto", "auair", "mot", "visdrone"):
-        raise ConfigError(f"{path}: [source] detections_format must be auto, auair, mot or visdrone, "
+    if src.get("detections_format", "auto") not in ("auto", "mot", "visdrone"):
+        raise ConfigError(f"{path}: [source] detections_format must be auto, mot or visdrone "
+                          f"(AU-AIR JSON is kind = 'auair'), "
                           f"not {src['detections_format']!r}")
     for k in ("video_file", "detections", "target", "flight_log"):
         if src.get(k) and src["kind"] not in ("frames", "video"):

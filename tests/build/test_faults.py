@@ -39,6 +39,16 @@ def _copy(tiny_build, root: Path) -> Pipeline:
     return Pipeline(tiny_build.manifest, root)
 
 
+def _sfm_with(tiny_build, root: Path, overrides: dict) -> Pipeline:
+    """The copy in ``root`` with these sfm settings on top of tiny's, built up to sfm."""
+    m = tiny_build.manifest
+    stages = {k: dict(v) for k, v in m.stages.items()}
+    stages["sfm"] = {**stages.get("sfm", {}), **overrides}
+    p = Pipeline(dataclasses.replace(m, stages=stages), root)
+    p.run(until="sfm")
+    return p
+
+
 def _kill_during(root: Path, force: str, ready, timeout: float = 300) -> None:
     """Start `aatrack build tiny --force STAGE` and SIGKILL it once ready(layout_dir) is true."""
     env = {**os.environ, "AATRACK_QUIET": "1"}
@@ -107,14 +117,9 @@ def test_a_change_reruns_exactly_the_stages_downstream(tiny_build, tmp_path):
 
 def test_a_mapper_or_camera_change_reuses_features_and_matches(tiny_build, tmp_path):
     _copy(tiny_build, tmp_path)
-    m = tiny_build.manifest
 
     def build(sfm: dict) -> dict:
-        stages = {k: dict(v) for k, v in m.stages.items()}
-        stages["sfm"] = {**stages.get("sfm", {}), **sfm}
-        p = Pipeline(dataclasses.replace(m, stages=stages), tmp_path)
-        p.run(until="sfm")
-        return json.loads((p.layout.sfm / "timing.json").read_text())
+        return json.loads((_sfm_with(tiny_build, tmp_path, sfm).layout.sfm / "timing.json").read_text())
 
     assert build({"camera_model": "SIMPLE_RADIAL", "global_ba_ratio": 2.0})["reused_from_cache"] == ["extract", "match"]
     assert build({"overlap": 6})["reused_from_cache"] == ["extract"]
@@ -146,15 +151,10 @@ def test_a_refined_focal_length_is_bounded_by_what_states_the_prior(tiny_build, 
     mapped again with it fixed. The same prior as the default (nothing states the lens) is refined freely, and the
     estimate lands near the truth (measured: 0.55 % off; the test allows 2 %)."""
     _copy(tiny_build, tmp_path)
-    m = tiny_build.manifest
     truth = 240 / math.tan(math.radians(79.6 / 2))
 
     def sfm(extra: dict) -> dict:
-        stages = {k: dict(v) for k, v in m.stages.items()}
-        stages["sfm"] = {**stages.get("sfm", {}), **extra}
-        p = Pipeline(dataclasses.replace(m, stages=stages), tmp_path)
-        p.run(until="sfm")
-        return json.loads((p.layout.sfm / "report.json").read_text())
+        return json.loads((_sfm_with(tiny_build, tmp_path, extra).layout.sfm / "report.json").read_text())
 
     stated = sfm({"hfov_deg": 70.0})
     assert stated["focal_prior_source"] == "manifest" and stated["focal_refinement_rejected_pct"] is not None
@@ -172,11 +172,7 @@ def test_pose_priors_put_the_model_in_the_flight_log_s_metres(tiny_build, tmp_pa
     from aatrack_core import schema
 
     _copy(tiny_build, tmp_path)
-    m = tiny_build.manifest
-    stages = {k: dict(v) for k, v in m.stages.items()}
-    stages["sfm"] = {**stages.get("sfm", {}), "pose_priors": True}
-    p = Pipeline(dataclasses.replace(m, stages=stages), tmp_path)
-    p.run(until="sfm")
+    p = _sfm_with(tiny_build, tmp_path, {"pose_priors": True})
     assert json.loads((p.layout.sfm / "report.json").read_text())["pose_priors"] == 40
     frames = schema.read_parquet(p.layout.frames, "frames").to_pydict()
     prior = _prior_positions(frames)
