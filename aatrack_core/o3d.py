@@ -40,7 +40,7 @@ class RayScene:
 
     def cast(self, rays: np.ndarray) -> dict[str, np.ndarray]:
         """rays: (..., 6) float32 [origin, direction]; returns t_hit, geometry_ids, primitive_ids, normals."""
-        r = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
+        r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32)))
         return {
             "t": r["t_hit"].numpy(),
             "geom": r["geometry_ids"].numpy(),

@@ -49,32 +49,73 @@ def ingest_auair_sample() -> dict:
     return {"records": 80, "median_s": round(t, 4), "records_per_s": round(80 / t, 1)}
 
 
+RENDER_BASELINE = "d73ed94"
+"""The commit whose renderer ``synth_render`` times beside today's: the one before the renderer's rework."""
+
+
+def _baseline_renderer():
+    """The Renderer class of ``RENDER_BASELINE`` (its render.py from git, in this package's context), or None
+    outside a git checkout that has that commit."""
+    import subprocess
+    import types
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        src = subprocess.run(["git", "-C", str(root), "show", f"{RENDER_BASELINE}:aatrack_build/synth/render.py"],
+                             capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    mod = types.ModuleType("aatrack_build.synth._render_baseline")
+    mod.__package__ = "aatrack_build.synth"
+    exec(compile(src, f"{RENDER_BASELINE}:render.py", "exec"), mod.__dict__)
+    return mod.Renderer
+
+
 @bench
 def synth_render() -> dict:
-    """Rendering one generated frame (ray casting, shading, masks, truth rows, JPEG) at the default size and at 1920x1080."""
+    """Rendering one generated frame (ray casting, shading, masks, truth rows, JPEG) at the default size and at
+    1920x1080: today's renderer and the one of ``RENDER_BASELINE``, alternating frame by frame on the same frames
+    in one process, with every written file compared byte for byte."""
     import dataclasses
+    import hashlib
 
     import numpy as np
 
     from aatrack_build import synth
     from aatrack_build.synth import render
 
-    out = {}
+    baseline = _baseline_renderer()
+    kinds = {"today": render.Renderer, **({"baseline": baseline} if baseline else {})}
+    out = {"baseline_commit": RENDER_BASELINE if baseline else None}
     for w, h in ((960, 540), (1920, 1080)):
         cfg = dataclasses.replace(synth.Config(), frames=12, width=w, height=h)
         world = synth.World(cfg)
-        r = render.Renderer(world.K, w, h, world.texture(), cfg.scene_extent_m, cfg.texture_res_m, world.trees,
-                            world.buildings, 4 * cfg.scene_extent_m, world.detail)
+        tex = world.texture()
+        rs = {k: R(world.K, w, h, tex, cfg.scene_extent_m, cfg.texture_res_m, world.trees, world.buildings,
+                   4 * cfg.scene_extent_m, world.detail) for k, R in kinds.items()}
+        ts = {k: [] for k in rs}
+        same = True
         with tempfile.TemporaryDirectory() as d:
-            ts = []
             for i in range(8):
-                t0 = time.perf_counter()
-                synth.render_frame(world, r, i, Path(d))
-                ts.append(time.perf_counter() - t0)
-        med = statistics.median(ts[1:])
-        out[f"{w}x{h}_s_per_frame"] = round(med, 3)
-        out[f"{w}x{h}_frames_per_s"] = round(1 / med, 2)
-    out["note"] = "one process; `synth` renders with one process per core (2 here) for long sequences"
+                digests = {}
+                for k, r in rs.items():
+                    work = Path(d) / k
+                    work.mkdir(exist_ok=True)
+                    t0 = time.perf_counter()
+                    synth.render_frame(world, r, i, work)
+                    ts[k].append(time.perf_counter() - t0)
+                    digests[k] = [hashlib.sha1((work / f"{i:06d}.{e}").read_bytes()).hexdigest()
+                                  for e in ("jpg", "json", "npz")]
+                same &= len({tuple(v) for v in digests.values()}) == 1
+        med = {k: statistics.median(v[1:]) for k, v in ts.items()}
+        out[f"{w}x{h}_s_per_frame"] = round(med["today"], 3)
+        out[f"{w}x{h}_frames_per_s"] = round(1 / med["today"], 2)
+        if baseline:
+            out[f"{w}x{h}_baseline_s_per_frame"] = round(med["baseline"], 3)
+            out[f"{w}x{h}_speedup"] = round(med["baseline"] / med["today"], 2)
+            out[f"{w}x{h}_byte_identical"] = bool(same)
+    out["note"] = ("one process, Open3D's ray caster on every core; `synth` renders with one process per core (2 "
+                   "here) for long sequences")
     return out
 
 

@@ -45,6 +45,17 @@ def car_mesh(dims) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return v, f, mat
 
 
+def _rows(a: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """a[at] for an index array over the first axis (np.take: a third of the time of fancy indexing on rows)."""
+    return np.take(a, at, axis=0)
+
+
+def _put_rows(dst: np.ndarray, at: np.ndarray, src: np.ndarray) -> None:
+    """dst[at] = src for rows of a contiguous (N, k) array, as whole rows (one copy per row, not per element)."""
+    row = np.dtype((np.void, dst.dtype.itemsize * dst.shape[1]))
+    dst.view(row).reshape(-1)[at] = np.ascontiguousarray(src, dst.dtype).view(row).reshape(-1)
+
+
 def remap_points(src: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -> np.ndarray:
     """Bilinear lookup of src at (mx, my) for a flat list of points (cv2.remap wants a 2D map < 32767 rows)."""
     n = len(mx)
@@ -74,31 +85,46 @@ class Renderer:
         self.tex_extent, self.tex_res = tex_extent, tex_res
         self.detail = detail.astype(np.float32)  # (N, N) noise tile in [0, 1], wraps
         self._car_cache: dict[tuple, tuple] = {}
+        yy, xx = np.mgrid[0:height, 0:width]
+        r2 = ((xx - width / 2) / width) ** 2 + ((yy - height / 2) / height) ** 2
+        self._vignette = (1 - 0.35 * r2)[..., None].astype(np.float32)
+        self._rays = np.empty((height * width, 6), np.float32)
 
-    def _ground_colour(self, X: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+    def _ground_colour(self, X: np.ndarray, footprint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Trilinear lookup in the texture's mip levels: each point blends its level ``lo`` (weight 1 - frac) and
+        the next (weight frac); a point whose frac is 0 (finer than the texture) reads one level only, the other
+        term being exactly zero. Returns the order of the points (by level) and their colours in that order, so
+        that every level is a contiguous run and the caller places the colours once."""
         E, res = self.tex_extent, self.tex_res
         col = ((X[:, 0] + E) / res - 0.5).astype(np.float32)
         row = ((E - X[:, 1]) / res - 0.5).astype(np.float32)
         lvl = np.clip(np.log2(np.maximum(footprint / res, 1e-6)), 0, len(self.mips) - 1)
-        out = np.zeros((len(X), 3), np.float32)
         lo = np.floor(lvl).astype(int)
-        frac = (lvl - lo)[:, None]
-        for k, tex in enumerate(self.mips):
-            sel = (lo == k) | (lo == k - 1)
-            if not sel.any():
-                continue
-            s = 2.0 ** k
-            c = remap_points(tex, (col[sel] + 0.5) / s - 0.5, (row[sel] + 0.5) / s - 0.5, cv2.BORDER_REFLECT_101)
-            wgt = np.where((lo[sel] == k)[:, None], 1 - frac[sel], frac[sel])
-            out[sel] += wgt * c
-        return out
+        frac = lvl - lo
+        flat = frac == 0
+        order = np.argsort((2 * lo + flat).astype(np.int8), kind="stable")
+        col, row, frac, key = col[order], row[order], frac[order][:, None], (2 * lo + flat)[order]
+        ends = np.searchsorted(key, np.arange(2 * len(self.mips) + 1))
+        out = np.empty((len(X), 3), np.float32)
+        for k in range(len(self.mips)):
+            a, b, c = ends[2 * k], ends[2 * k + 1], ends[2 * k + 2]  # [a, b) blend two levels, [b, c) one
+            if c > a:
+                out[a:c] = (1 - frac[a:c]) * self._mip_lookup(k, col[a:c], row[a:c])
+            if b > a and k + 1 < len(self.mips):
+                out[a:b] += frac[a:b] * self._mip_lookup(k + 1, col[a:b], row[a:b])
+        return order, out
+
+    def _mip_lookup(self, k: int, col: np.ndarray, row: np.ndarray) -> np.ndarray:
+        s = 2.0 ** k
+        return remap_points(self.mips[k], (col + 0.5) / s - 0.5, (row + 0.5) / s - 0.5, cv2.BORDER_REFLECT_101)
 
     def _detail(self, a: np.ndarray, b: np.ndarray, scale: float) -> np.ndarray:
         n = self.detail.shape[0]
         return remap_points(self.detail, (a / scale) % n, (b / scale) % n, cv2.BORDER_WRAP)
 
     def vehicles_scene(self, cars: list[tuple[int, tuple, np.ndarray, float, float, float]]):
-        """cars: (oid, dims, colour, x, y, yaw). Returns the scene and per-car arrays, or None."""
+        """cars: (oid, dims, colour, x, y, yaw). Returns the scene, the material per triangle and the vertices
+        (world, per car 16), or None."""
         if not cars:
             return None
         vs, fs, mats = [], [], []
@@ -113,86 +139,119 @@ class Renderer:
             fs.append(f + 16 * i)
             mats.append(m)
         sc = RayScene()
-        sc.add(np.vstack(vs), np.vstack(fs))
-        return sc, np.concatenate(mats)
+        V = np.vstack(vs)
+        sc.add(V, np.vstack(fs))
+        return sc, np.concatenate(mats), V
+
+    def _rays_near(self, R: np.ndarray, t: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """Flat indices of the pixels whose rays can meet the vehicles: those inside a vehicle's projected bounding
+        box (two pixels wider, against rounding); none for a vehicle wholly behind the camera (rays go forwards),
+        every pixel for one that reaches across the camera's plane. A ray outside them misses every vehicle, so
+        casting only these changes nothing but the time."""
+        Xc = V.astype(np.float64).reshape(-1, 16, 3) @ R.T + t
+        z = Xc[..., 2]
+        ahead = (z > 1e-3).all(1)
+        if ((z > 1e-3).any(1) & ~ahead).any():
+            return np.arange(self.h * self.w)
+        Xc = Xc[ahead]
+        u = Xc[..., 0] / Xc[..., 2] * self.K[0, 0] + self.K[0, 2]
+        v = Xc[..., 1] / Xc[..., 2] * self.K[1, 1] + self.K[1, 2]
+        near = np.zeros((self.h, self.w), bool)
+        for a, b, c, d in zip(np.floor(u.min(1) - 2.5), np.ceil(u.max(1) + 1.5),
+                              np.floor(v.min(1) - 2.5), np.ceil(v.max(1) + 1.5)):
+            near[int(np.clip(c, 0, self.h)):int(np.clip(d, 0, self.h)) + 1,
+                 int(np.clip(a, 0, self.w)):int(np.clip(b, 0, self.w)) + 1] = True
+        return np.flatnonzero(near)
 
     def render(self, R: np.ndarray, t: np.ndarray, cars: list, rng: np.random.Generator, noise_sigma: float):
         """Returns rgb (H, W, 3) uint8, z-depth (H, W) float32, visible car index (H, W) int32 (-1 none),
-        unoccluded car index (H, W) int32."""
+        unoccluded car index (H, W) int32.
+
+        Each surface's colour is computed on its own pixels only (index arrays, no full-frame temporaries), the
+        vehicles are cast only where they can be seen, and the vignetting is made once: ``make bench``
+        synth_render compares it with the renderer before this, whose output it reproduces byte for byte."""
         C = -R.T @ t
+        C32 = C.astype(np.float32)
         dirs = self.rays_c @ R.astype(np.float32)
-        rays = np.concatenate([np.broadcast_to(C.astype(np.float32), dirs.shape), dirs], 1)
+        rays = self._rays  # reused: a fresh 50 MB array per 1080p frame costs its page faults
+        rays[:, :3] = C32
+        rays[:, 3:] = dirs
         hs = self.static.cast(rays)
         depth = hs["t"].copy()
         n = len(depth)
         car_vis = np.full(n, -1, np.int32)
         car_all = np.full(n, -1, np.int32)
-        normal = hs["normal"]
+        normal = np.array(hs["normal"])
         geom = hs["geom"].astype(np.int64)
         prim = hs["prim"].astype(np.int64)
         dyn = self.vehicles_scene(cars)
         if dyn is not None:
-            sc, mats = dyn
-            hd = sc.cast(rays)
+            sc, mats, V = dyn
+            sub = self._rays_near(R, t, V)
+            hd = sc.cast(_rows(rays, sub))
             hit = hd["geom"] != INVALID_ID
-            car_all[hit] = (hd["prim"][hit] // CAR_TRIS).astype(np.int32)
-            nearer = hit & (hd["t"] < depth)
-            car_vis[nearer] = car_all[nearer]
-            depth[nearer] = hd["t"][nearer]
-            normal = np.where(nearer[:, None], hd["normal"], normal)
-            geom[nearer] = 100
-            prim[nearer] = hd["prim"][nearer]
-        X = C[None, :].astype(np.float32) + depth[:, None] * dirs
+            at = sub[hit]
+            car_all[at] = (hd["prim"][hit] // CAR_TRIS).astype(np.int32)
+            nearer = hd["t"][hit] < depth[at]
+            j = at[nearer]
+            car_vis[j] = car_all[j]
+            depth[j] = hd["t"][hit][nearer]
+            _put_rows(normal, j, _rows(_rows(hd["normal"], np.flatnonzero(hit)), np.flatnonzero(nearer)))
+            geom[j] = 100
+            prim[j] = hd["prim"][hit][nearer]
         rgb = np.zeros((n, 3), np.float32)
+
+        def surface(g):
+            at = np.flatnonzero(geom == g)
+            return at, C32[None, :] + depth[at, None] * _rows(dirs, at)
+
         # ground
-        m = geom == self.g_ground
-        if m.any():
-            ray_len = np.linalg.norm(dirs[m], axis=1)
-            cosi = np.abs(dirs[m, 2]) / ray_len
-            foot = depth[m] * ray_len / self.K[0, 0] / np.maximum(cosi, 0.05)
-            rgb[m] = self._ground_colour(X[m], foot)
+        at, X = surface(self.g_ground)
+        if len(at):
+            ray_len = np.linalg.norm(_rows(dirs, at), axis=1)
+            cosi = np.abs(dirs[:, 2][at]) / ray_len
+            foot = depth[at] * ray_len / self.K[0, 0] / np.maximum(cosi, 0.05)
+            order, colour = self._ground_colour(X, foot)
+            _put_rows(rgb, at[order], colour)
         # trees
-        m = geom == self.g_trees
-        if m.any():
-            base = self.trees.colour[prim[m]] * 255
-            d = self._detail(X[m, 0] + 0.6 * X[m, 2], X[m, 1] - 0.4 * X[m, 2], 0.06)
-            rgb[m] = base * (0.55 + 0.9 * d[:, None])
+        at, X = surface(self.g_trees)
+        if len(at):
+            base = self.trees.colour[prim[at]] * 255
+            d = self._detail(X[:, 0] + 0.6 * X[:, 2], X[:, 1] - 0.4 * X[:, 2], 0.06)
+            _put_rows(rgb, at, base * (0.55 + 0.9 * d[:, None]))
         # buildings
-        m = geom == self.g_build
-        if m.any():
-            base = self.buildings.colour[prim[m]] * 255
-            kind = self.buildings.kind[prim[m]]
-            d = self._detail(X[m, 0] + X[m, 2], X[m, 1] - X[m, 2], 0.04)
+        at, X = surface(self.g_build)
+        if len(at):
+            base = self.buildings.colour[prim[at]] * 255
+            kind = self.buildings.kind[prim[at]]
+            d = self._detail(X[:, 0] + X[:, 2], X[:, 1] - X[:, 2], 0.04)
             col = base * (0.8 + 0.35 * d[:, None])
             wall = kind == 2
-            hor = X[m, 0] * normal[m, 1] - X[m, 1] * normal[m, 0]
-            win = wall & ((hor / 2.6) % 1.0 > 0.35) & ((hor / 2.6) % 1.0 < 0.8) & ((X[m, 2] / 3.0) % 1.0 > 0.35) \
-                & ((X[m, 2] / 3.0) % 1.0 < 0.8) & (X[m, 2] > 1.0)
+            nm = _rows(normal, at)
+            hor = X[:, 0] * nm[:, 1] - X[:, 1] * nm[:, 0]
+            win = wall & ((hor / 2.6) % 1.0 > 0.35) & ((hor / 2.6) % 1.0 < 0.8) & ((X[:, 2] / 3.0) % 1.0 > 0.35) \
+                & ((X[:, 2] / 3.0) % 1.0 < 0.8) & (X[:, 2] > 1.0)
             col[win] = np.array([45, 55, 70]) + 40 * d[win, None]
             roof = kind == 3
             col[roof] = (90 + 60 * d[roof])[:, None] * np.array([1.0, 0.98, 0.95])
-            rgb[m] = col
+            _put_rows(rgb, at, col)
         # vehicles
-        m = geom == 100
-        if m.any():
-            idx = car_vis[m]
+        at = np.flatnonzero(geom == 100)
+        if len(at):
             colours = np.array([c[2] for c in cars], np.float32) * 255
-            mat = mats[prim[m]]
-            col = colours[idx]
-            col[mat == 1] = GLASS * 255
-            rgb[m] = col
+            col = colours[car_vis[at]]
+            col[mats[prim[at]] == 1] = GLASS * 255
+            _put_rows(rgb, at, col)
         # sky (rarely seen)
-        m = geom == INVALID_ID
-        rgb[m] = np.array([170, 195, 225])
-        depth[m] = np.inf
+        at = np.flatnonzero(geom == INVALID_ID)
+        rgb[at] = np.array([170, 195, 225])
+        depth[at] = np.inf
         lam = np.clip(normal @ SUN.astype(np.float32), 0, 1)
         rgb *= (0.5 + 0.55 * lam)[:, None]
         img = rgb.reshape(self.h, self.w, 3)
         # lens: slight blur and vignetting; sensor: noise
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
-        yy, xx = np.mgrid[0:self.h, 0:self.w]
-        r2 = ((xx - self.w / 2) / self.w) ** 2 + ((yy - self.h / 2) / self.h) ** 2
-        img *= (1 - 0.35 * r2)[..., None].astype(np.float32)
+        img *= self._vignette
         img += rng.normal(0, noise_sigma, img.shape).astype(np.float32)
         rgb8 = np.clip(img, 0, 255).astype(np.uint8)
         return (rgb8, depth.reshape(self.h, self.w).astype(np.float32), car_vis.reshape(self.h, self.w),

@@ -82,3 +82,46 @@ def test_killed_render_resumes_to_the_same_bytes(tiny_build, tmp_path):
         assert a == b
         diff = [f for f in a if sha256_file(ref.dir / f) != sha256_file(p.layout.dir / f)]
         assert diff == [], diff[:5]
+
+
+def test_vehicles_are_cast_only_where_they_can_be_seen_and_the_image_is_the_same():
+    """The renderer casts the vehicles' rays only inside their projected boxes; with cars in view, beside it,
+    behind the camera and across its plane, the frame equals the one cast on every pixel, byte for byte."""
+    import dataclasses
+
+    from aatrack_build import synth
+    from aatrack_build.synth import render
+
+    cfg = dataclasses.replace(synth.Config(), frames=2, width=320, height=180)
+    world = synth.World(cfg)
+    r = render.Renderer(world.K, cfg.width, cfg.height, world.texture(), cfg.scene_extent_m, cfg.texture_res_m,
+                        world.trees, world.buildings, 4 * cfg.scene_extent_m, world.detail)
+    R, t = world.flight.R[0], world.flight.t[0]
+    C = -R.T @ t
+    ahead = R[2]  # the optical axis in the world
+    ground_ahead = C - ahead * C[2] / ahead[2]  # where it meets the ground
+    dims = (4.5, 1.8, 1.5)
+    cars_in_view = [(1, dims, np.array([0.8, 0.1, 0.1]), *ground_ahead[:2], 0.3),
+                    (2, dims, np.array([0.1, 0.1, 0.8]), ground_ahead[0] + 300, ground_ahead[1], 0.0)]
+    behind = C - 40 * np.r_[ahead[:2], 0]
+    scenes = {"in view and beside": cars_in_view, "one behind the camera": cars_in_view + [(3, dims, np.ones(3), *behind[:2], 0.0)]}
+    for name, cars in scenes.items():
+        fast = r.render(R, t, cars, np.random.default_rng(1), 2.0)
+        sub = r._rays_near(R, t, r.vehicles_scene(cars)[2])
+        assert 0 < len(sub) < cfg.width * cfg.height / 4, name  # the subset is what is cast
+        full = render.Renderer._rays_near
+        try:
+            render.Renderer._rays_near = lambda self, R, t, V: np.arange(self.h * self.w)
+            every = r.render(R, t, cars, np.random.default_rng(1), 2.0)
+        finally:
+            render.Renderer._rays_near = full
+        assert (every[2] == 0).any(), name  # the car in view is seen
+        for a, b in zip(fast, every):
+            assert a.tobytes() == b.tobytes(), name
+    # a vehicle across the camera's plane (which meets the ground s metres along the view's heading): every
+    # pixel is cast
+    h = ahead[:2] / np.linalg.norm(ahead[:2])
+    s = C[2] * ahead[2] / np.linalg.norm(ahead[:2])
+    across = (4, (40.0, 2.0, 2.0), np.ones(3), *(C[:2] + s * h), float(np.arctan2(h[1], h[0])))
+    V = r.vehicles_scene([across])[2]
+    assert len(r._rays_near(R, t, V)) == cfg.width * cfg.height
