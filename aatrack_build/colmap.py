@@ -193,7 +193,8 @@ def read_model(folder: Path) -> pycolmap.Reconstruction:
 
 
 def poses(rec: pycolmap.Reconstruction) -> dict[str, dict]:
-    """Per registered image name: qvec (w,x,y,z), tvec, centre, camera params, observations, mean reprojection error."""
+    """Per registered image name: qvec (w,x,y,z), tvec, centre, camera params and its pinhole intrinsics (fx, fy,
+    cx, cy), observations, mean reprojection error."""
     out = {}
     errs: dict[int, list[float]] = {}
     for pid, p in rec.points3D.items():
@@ -209,6 +210,8 @@ def poses(rec: pycolmap.Reconstruction) -> dict[str, dict]:
             "qvec": np.array([w, x, y, z]), "tvec": np.asarray(T.translation, float),
             "centre": np.asarray(im.projection_center(), float), "model": cam.model.name,
             "params": np.asarray(cam.params, float), "width": cam.width, "height": cam.height,
+            "intrinsics": [float(cam.focal_length_x), float(cam.focal_length_y), float(cam.principal_point_x),
+                           float(cam.principal_point_y)],
             "observations": int(im.num_points3D), "error": float(np.mean(errs.get(iid, [np.nan]))),
         }
     return out

@@ -132,16 +132,23 @@ def focal_prior(cfg: Config, layout: Layout, width: int, height: int) -> tuple[f
     return cfg.default_hfov_deg, "default"
 
 
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+"""COLMAP models a shared camera may use: pinhole, one or two radial terms, or OpenCV's two radial and two
+tangential terms. The stages after SfM use the pinhole part (fx, fy, cx, cy) and leave the distortion out. On
+UAV123 truck4 (no stated lens) none straightened the model: horizon tilt 15.3 degrees with SIMPLE_RADIAL, 14.5 with
+RADIAL (k1 -0.080, k2 0.012), and OPENCV fell into fx 1020 / fy 330 px with 0.11 tangential distortion."""
+
+
 def camera_params(cfg: Config, width: int, height: int, hfov_deg: float | None = None) -> list[float]:
+    """COLMAP parameters of ``cfg.camera_model`` for the focal-length prior: the principal point at the centre,
+    every distortion term 0 (pycolmap's own layout of each model)."""
+    import pycolmap
+
+    if cfg.camera_model not in CAMERA_MODELS:
+        raise StageError(f"camera_model {cfg.camera_model!r} not supported ({', '.join(CAMERA_MODELS)})")
     f = (width / 2) / np.tan(np.deg2rad(hfov_deg if hfov_deg is not None else
                                         (cfg.hfov_deg if cfg.hfov_deg is not None else cfg.default_hfov_deg)) / 2)
-    if cfg.camera_model == "SIMPLE_PINHOLE":
-        return [f, width / 2, height / 2]
-    if cfg.camera_model == "PINHOLE":
-        return [f, f, width / 2, height / 2]
-    if cfg.camera_model == "SIMPLE_RADIAL":
-        return [f, width / 2, height / 2, 0.0]
-    raise StageError(f"camera_model {cfg.camera_model!r} not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL)")
+    return [float(v) for v in pycolmap.Camera.create_from_model_name(1, cfg.camera_model, f, width, height).params]
 
 
 def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
@@ -222,14 +229,12 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     shutil.copytree(log, tmp / "log")
     nan3, nan4 = [np.nan] * 3, [np.nan] * 4
     rows = [ps.get(n) for n in names]
-    fx = [r["params"][0] if r else np.nan for r in rows]
-    fy = [(r["params"][1] if r["model"] == "PINHOLE" else r["params"][0]) if r else np.nan for r in rows]
-    cxi = 2 if rows and rows[0] and rows[0]["model"] == "PINHOLE" else 1
+    k = [r["intrinsics"] if r else [np.nan] * 4 for r in rows]  # fx, fy, cx, cy
     schema.write_parquet({
         "frame": frames["frame"], "image_name": names, "registered": reg,
         "qvec": np.array([r["qvec"] if r else nan4 for r in rows]), "tvec": np.array([r["tvec"] if r else nan3 for r in rows]),
-        "centre": np.array([r["centre"] if r else nan3 for r in rows]), "fx": fx, "fy": fy,
-        "cx": [r["params"][cxi] if r else np.nan for r in rows], "cy": [r["params"][cxi + 1] if r else np.nan for r in rows],
+        "centre": np.array([r["centre"] if r else nan3 for r in rows]), "fx": [v[0] for v in k], "fy": [v[1] for v in k],
+        "cx": [v[2] for v in k], "cy": [v[3] for v in k],
         "observations": [r["observations"] if r else 0 for r in rows],
         "reproj_error": [r["error"] if r else np.nan for r in rows],
     }, "poses", tmp / "poses_sfm.parquet")
