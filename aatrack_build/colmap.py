@@ -146,6 +146,8 @@ class MapOptions:
     ignore_redundant_points: bool = False
     init_min_tri_angle_deg: float = 16.0
     global_ba_function_tolerance: float = 0.0
+    image_names: tuple[str, ...] = ()
+    """Map only these images (all when empty)."""
     defaults: bool = False
 
 
@@ -169,6 +171,8 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
         o.mapper.num_threads = opt.threads
         o.mapper.random_seed = opt.seed
         o.extract_colors = True
+        if opt.image_names:
+            o.image_names = list(opt.image_names)
     else:
         o.num_threads = opt.threads
     out.mkdir(parents=True, exist_ok=True)
@@ -192,6 +196,12 @@ def read_model(folder: Path) -> pycolmap.Reconstruction:
     return pycolmap.Reconstruction(str(folder))
 
 
+def _camera_entries(cam: pycolmap.Camera) -> dict:
+    return {"model": cam.model.name, "params": np.asarray(cam.params, float), "width": cam.width,
+            "height": cam.height, "intrinsics": [float(cam.focal_length_x), float(cam.focal_length_y),
+                                                 float(cam.principal_point_x), float(cam.principal_point_y)]}
+
+
 def poses(rec: pycolmap.Reconstruction) -> dict[str, dict]:
     """Per registered image name: qvec (w,x,y,z), tvec, centre, camera params and its pinhole intrinsics (fx, fy,
     cx, cy), observations, mean reprojection error."""
@@ -208,12 +218,63 @@ def poses(rec: pycolmap.Reconstruction) -> dict[str, dict]:
         cam = rec.cameras[im.camera_id]
         out[im.name] = {
             "qvec": np.array([w, x, y, z]), "tvec": np.asarray(T.translation, float),
-            "centre": np.asarray(im.projection_center(), float), "model": cam.model.name,
-            "params": np.asarray(cam.params, float), "width": cam.width, "height": cam.height,
-            "intrinsics": [float(cam.focal_length_x), float(cam.focal_length_y), float(cam.principal_point_x),
-                           float(cam.principal_point_y)],
+            "centre": np.asarray(im.projection_center(), float), **_camera_entries(cam),
             "observations": int(im.num_points3D), "error": float(np.mean(errs.get(iid, [np.nan]))),
         }
+    return out
+
+
+def register_to_model(db: Path, rec: pycolmap.Reconstruction, names: list[str], seed: int = 0) -> dict[str, dict]:
+    """Absolute poses of images that are not in ``rec``, in the entries of ``poses``. An image's 2D-3D
+    correspondences come through its verified matches to every image whose features are tied to the model's
+    points: the model's own images, then the images registered here (by their inliers), so a frame matched only
+    to other non-model frames still finds points (passes until none is added). Each pose is COLMAP's LO-RANSAC and
+    refinement with the model's camera and the incremental mapper's own acceptance (at least 30 inliers and a
+    quarter of the correspondences within 12 px). Images that fail are left out. The model itself is not
+    changed: these images add no observations."""
+    mo = pycolmap.IncrementalMapperOptions()
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = mo.abs_pose_max_error
+    est.ransac.random_seed = seed
+    cam = next(iter(rec.cameras.values()))
+    xyz = {pid: p.xyz for pid, p in rec.points3D.items()}
+    out: dict[str, dict] = {}
+    with pycolmap.Database.open(str(db)) as d:
+        ids = {im.name: im.image_id for im in d.read_all_images()}
+        # feature index -> point id, per image tied to the model
+        tied = {im.name: {k: p.point3D_id for k, p in enumerate(im.points2D) if p.has_point3D()}
+                for im in rec.images.values() if im.has_pose}
+        todo = [n for n in names if n in ids and n not in tied]
+        while todo:
+            added = []
+            for n in todo:
+                i = ids[n]
+                feats, pids = [], []
+                for m, fmap in tied.items():
+                    if not d.exists_two_view_geometry(i, ids[m]):
+                        continue
+                    for a, b in np.asarray(d.read_two_view_geometry(i, ids[m]).inlier_matches):  # columns: i, m
+                        if int(b) in fmap:
+                            feats.append(int(a))
+                            pids.append(fmap[int(b)])
+                if len(feats) < mo.abs_pose_min_num_inliers:
+                    continue
+                xy = d.read_keypoints(i)[:, :2]
+                P2, P3 = xy[feats].astype(float), np.array([xyz[p] for p in pids], float)
+                r = pycolmap.estimate_and_refine_absolute_pose(P2, P3, cam, est)
+                if r is None or r["num_inliers"] < max(mo.abs_pose_min_num_inliers, mo.abs_pose_min_inlier_ratio * len(P2)):
+                    continue
+                T, ok = r["cam_from_world"], np.asarray(r["inlier_mask"], bool)
+                R, t = T.rotation.matrix(), np.asarray(T.translation, float)
+                uv = cam.img_from_cam(P3[ok] @ R.T + t)
+                x, y, z, w = T.rotation.quat
+                out[n] = {"qvec": np.array([w, x, y, z]), "tvec": t, "centre": -R.T @ t, **_camera_entries(cam),
+                          "observations": int(ok.sum()), "error": float(np.mean(np.linalg.norm(uv - P2[ok], axis=1)))}
+                added.append((n, {f: p for f, p, k in zip(feats, pids, ok) if k}))
+            if not added:
+                break
+            tied.update(added)
+            todo = [n for n in todo if n not in out]
     return out
 
 

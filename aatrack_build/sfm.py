@@ -80,9 +80,11 @@ class Config:
     first_octave: int = 0
     """SIFT's first octave; COLMAP's default -1 doubles the image first (about 3x slower, for small images)."""
     overlap: int = 8
-    """Sequential matching: each frame is matched with the next `overlap` frames."""
+    """Sequential matching: each frame is matched with the next `overlap` frames ..."""
     quadratic_overlap: bool = True
-    """Also match frames 2^k apart (helps close small loops and bridge weak frames)."""
+    """... or, with this, with the frames 1, 2, 4, ..., 2^(overlap - 1) apart (pycolmap 4.2.1 pairs these instead of
+    the next `overlap`: seen in a database of 200 frames, whose pairs lie 1, 2, 4, ..., 128 frames apart). The
+    far pairs bridge weak frames and close small loops."""
     threads: int = 2
     """Threads for feature extraction and matching."""
     map_threads: int = 1
@@ -108,6 +110,24 @@ class Config:
     mask_vehicles: bool = True
     """Mask the detection boxes (dilated, see ``vehicle_mask.Margin``) out of feature extraction: vehicles, moving
     or parked, give no features, matches or points."""
+    keyframe_step: int = 1
+    """Map every this many-th frame incrementally, then register each other frame to the finished model by its
+    absolute pose (``colmap.register_to_model``); 1 maps every frame. With ``quadratic_overlap`` the step must be a
+    power of two (the sequential matcher pairs frames 1, 2, 4, 8, ... apart; keyframes three apart had no
+    matches). Where the keyframes do not hold (fewer than ``keyframes_min_registered`` of the frames registered),
+    every frame is mapped. Measured on the same features and matches (prototype, one run each, this 2-core
+    machine), every frame -> keyframes 4 apart: seq0's first 300 frames 146.7 s -> 16.9 s (8.7x), camera error
+    0.045 -> 0.025 % of the path; sweep variant 5000 (200 frames) 34.5 s -> 3.9 s (8.8x), 0.395 -> 0.156 %
+    (``make bench`` sfm_mapping measures it again). Off by default all the same: on 16 sweep variants rebuilt
+    with step 4 (5000-5007, 5100-5107) the shape held (camera error median 0.215 -> 0.152 % on the tune half,
+    0.070 -> 0.073 held out) but the metric frame did not: scale misses of the 2 % bar 1 -> 4 (5001 +1.2 ->
+    -3.1 %, 5103 -1.9 -> -4.0 %, 5106 -0.2 -> +8.4 %; 5107 missed before), metric camera error misses
+    1 -> 3, ground-normal misses 0 -> 2. The focal length, weakly held by flat ground, is refined from a quarter
+    of the frames and lands elsewhere (5001 -1.3 -> +3.5 % of the truth, 5103 +2.7 -> +5.6 %, 5106 -2.5 ->
+    +2.0 %); a final bundle adjustment with every frame's inliers added did not bring it back (5002: -0.7 ->
+    -4.9 %)."""
+    keyframes_min_registered: float = 0.98
+    """... the check's bar on the registered fraction."""
     seed: int = 0
     min_registered_fraction: float = 0.9
     """Fail the stage when fewer frames than this fraction are registered."""
@@ -163,6 +183,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if len(names) < 3:
         raise StageError(f"{layout.frames}: {len(names)} frame(s) is too short to reconstruct (need at least 3)")
 
+    step = cfg.keyframe_step
+    if step < 1 or (cfg.quadratic_overlap and step & (step - 1)):
+        raise StageError(f"keyframe_step = {step}: must be a power of two with quadratic_overlap (frames are matched "
+                         f"1, 2, 4, ... apart, so other keyframes would share no matches), and at least 1")
     work = layout.work("sfm")
     remove(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -176,24 +200,45 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                                           np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m]))
         t0 = time.time()
         prior = camera_params(cfg, W, H, hfov)[0]
-        models = _map(cfg, db, image_dir, work / "maps", len(names), cfg.refine_focal)
-        rejected = None
-        rec0, _ = colmap.largest(models)
         bound = cfg.max_focal_change_default if hfov_source == "default" else cfg.max_focal_change
-        if cfg.refine_focal and rec0 is not None:
-            change = float(next(iter(rec0.cameras.values())).params[0]) / prior - 1
-            if abs(change) > bound:
-                rejected = 100 * change
-                info(f"  sfm: the refined focal length moved {rejected:+.1f} % from the {hfov_source} prior (more "
-                     f"than {100 * bound:.0f} %): mapping again with it fixed")
-                models = _map(cfg, db, image_dir, work / "maps", len(names), False)
-        timing["map_s"] = time.time() - t0
 
-    rec, others = colmap.largest(models)
+        def map_with_prior(subset: list[str]):
+            """Map ``subset``; a refined focal length beyond the bound is rejected and the subset mapped again with
+            the prior fixed."""
+            models = _map(cfg, db, image_dir, work / "maps", subset, len(names), cfg.refine_focal)
+            rec0, _ = colmap.largest(models)
+            if cfg.refine_focal and rec0 is not None:
+                change = float(next(iter(rec0.cameras.values())).params[0]) / prior - 1
+                if abs(change) > bound:
+                    info(f"  sfm: the refined focal length moved {100 * change:+.1f} % from the {hfov_source} prior "
+                         f"(more than {100 * bound:.0f} %): mapping again with it fixed")
+                    return _map(cfg, db, image_dir, work / "maps", subset, len(names), False), 100 * change
+            return models, None
+
+        keys = keyframes(names, cfg.keyframe_step)
+        models, rejected = map_with_prior(keys)
+        rec, others = colmap.largest(models)
+        timing["map_s"] = time.time() - t0
+        t0 = time.time()
+        extra = {}
+        if rec is not None and len(keys) < len(names):
+            mapped = {im.name for im in rec.images.values() if im.has_pose}
+            rest = [n for n in names if n not in mapped]  # the other frames, and keyframes the mapper left out
+            extra = colmap.register_to_model(db, rec, rest, cfg.seed)
+            timing["register_s"] = time.time() - t0
+            if rec.num_reg_images() + len(extra) < cfg.keyframes_min_registered * len(names):
+                info(f"  sfm: {rec.num_reg_images()} of {len(keys)} keyframes and {len(extra)} of the {len(rest)} other "
+                     f"frames registered: mapping every frame")
+                t0 = time.time()
+                keys, extra = names, {}
+                models, rejected = map_with_prior(keys)
+                rec, others = colmap.largest(models)
+                timing["map_s"] += time.time() - t0
+
     if rec is None:
         raise StageError(f"sfm found no model for {m.name} ({len(names)} frames): too little overlap or texture; "
                          f"try a larger overlap, more features (max_features), or check the frames. COLMAP log: {log}")
-    ps = colmap.poses(rec)
+    ps = {**colmap.poses(rec), **extra}
     reg = [n in ps for n in names]
     frac = float(np.mean(reg))
     err = float(rec.compute_mean_reprojection_error())
@@ -209,6 +254,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
         "horizon_tilt_rms_deg": horizon_tilt(ps), "pose_priors": n_priors,
+        "keyframes": len(keys), "registered_by_absolute_pose": len(extra),
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
     reused = timing.pop("reused", [])
@@ -366,13 +412,20 @@ def _code_version(module: str) -> str:
     return _sha(Path(importlib.import_module(module).__file__))
 
 
-def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, n: int, refine_focal: bool) -> dict:
+def keyframes(names: list[str], step: int) -> list[str]:
+    """Every ``step``-th frame from the first."""
+    return list(names[::max(step, 1)])
+
+
+def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, subset: list[str], n_all: int, refine_focal: bool) -> dict:
+    """Incremental mapping of ``subset`` of the database's ``n_all`` frames."""
     from . import colmap
 
     remove(maps)
-    bar = iter(progress(range(n), "sfm: registering frames"))
+    bar = iter(progress(range(len(subset)), "sfm: mapping keyframes" if len(subset) < n_all else "sfm: registering frames"))
     next(bar, None)
     models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
+        image_names=tuple(subset) if len(subset) < n_all else (),
         threads=cfg.map_threads, refine_focal=refine_focal, refine_extra=refine_focal and cfg.refine_distortion,
         prior_position=cfg.pose_priors, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
         init_min_tri_angle_deg=cfg.init_min_tri_angle_deg, global_ba_function_tolerance=cfg.global_ba_function_tolerance,

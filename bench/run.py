@@ -194,6 +194,85 @@ def sfm_vs_exhaustive() -> dict:
     return out
 
 
+def _sim3_error_pct(names, centres: dict, truth) -> tuple[float, float]:
+    """Registered fraction and the camera centres' RMS error after a Sim(3) alignment, % of the true path."""
+    import numpy as np
+
+    from aatrack_build import quality
+
+    reg = np.array([n in centres for n in names])
+    S, T = np.array([centres[n] for n in names if n in centres]), truth[reg]
+    s, R, t = quality.align(S, T, True)
+    path = float(np.sum(np.linalg.norm(np.diff(truth, axis=0), axis=1)))
+    return float(reg.mean()), 100 * float(np.sqrt(np.mean(np.sum((s * S @ R.T + t - T) ** 2, 1)))) / path
+
+
+KEYFRAME_STEP = 4
+"""The keyframe spacing ``sfm_mapping`` measures against mapping every frame (``sfm.Config.keyframe_step``)."""
+
+
+@bench
+def sfm_mapping() -> dict:
+    """Mapping every frame (``keyframe_step = 1``, the default) against keyframes ``KEYFRAME_STEP`` apart and the
+    rest registered by absolute pose, side by side on the same features and matches of
+    the first BENCH_MAP_FRAMES (default 300) frames of seq0 and of the first sweep variant (sweep_5000, all 200):
+    seconds per frame, registered fraction, camera error against the truth; ``map_speedup`` is the ratio of the
+    seconds per frame, the worse of the two sequences. COLMAP's defaults with exhaustive matching are timed by
+    ``sfm_vs_exhaustive`` (on fewer frames: exhaustive matching of 300 would take hours here)."""
+    import dataclasses
+
+    import numpy as np
+
+    from aatrack_build import colmap, sfm
+    from aatrack_build.pipeline import Pipeline
+    from aatrack_core import manifest as mf
+    from aatrack_core import schema
+
+    n_max = int(__import__("os").environ.get("BENCH_MAP_FRAMES", "300"))
+    root = Path(__file__).resolve().parent.parent / "build"
+    out = {}
+    for seq in ("seq0", "sweep_5000"):
+        man = mf.load(seq) if seq == "seq0" else mf.load(str(root / "sweep" / "manifests" / f"{seq}.toml"))
+        p = Pipeline(man, root)
+        p.run(until="ingest")
+        frames = schema.read_parquet(p.layout.frames, "frames").to_pydict()
+        names = frames["image_name"][:n_max]
+        truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])[:len(names)]
+        cfg = p.config("sfm")
+        W, H = frames["width"][0], frames["height"][0]
+        hfov, _ = sfm.focal_prior(cfg, p.layout, W, H)
+        params = sfm.camera_params(cfg, W, H, hfov)
+        row = {"frames": len(names)}
+        with tempfile.TemporaryDirectory() as d, colmap.log_to(Path(d) / "log"):
+            db = Path(d) / "database.db"
+            t0 = time.perf_counter()
+            colmap.import_images(db, p.layout.images, names, cfg.camera_model, params)
+            colmap.extract(db, p.layout.images, names, cfg.camera_model, params, cfg.max_features, cfg.threads,
+                           cfg.first_octave)
+            row["extract_s_per_frame"] = round((time.perf_counter() - t0) / len(names), 4)
+            t0 = time.perf_counter()
+            colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
+            row["match_s_per_frame"] = round((time.perf_counter() - t0) / len(names), 4)
+            for label, step in (("every_frame", 1), ("keyframes", KEYFRAME_STEP)):
+                c = dataclasses.replace(cfg, keyframe_step=step)
+                t0 = time.perf_counter()
+                keys = sfm.keyframes(names, step)
+                rec, _ = colmap.largest(sfm._map(c, db, p.layout.images, Path(d) / label, keys, len(names),
+                                                 c.refine_focal))
+                centres = {k: v["centre"] for k, v in colmap.poses(rec).items()}
+                if len(keys) < len(names):
+                    centres.update({k: v["centre"] for k, v in colmap.register_to_model(
+                        db, rec, [n for n in names if n not in centres], c.seed).items()})
+                dt = time.perf_counter() - t0
+                frac, err = _sim3_error_pct(names, centres, truth)
+                row[label] = {"keyframe_step": step, "map_s_per_frame": round(dt / len(names), 4),
+                              "registered_fraction": round(frac, 4), "camera_error_sim3_pct_of_path": round(err, 4)}
+        row["map_speedup"] = round(row["every_frame"]["map_s_per_frame"] / row["keyframes"]["map_s_per_frame"], 2)
+        out[seq] = row
+    out["map_speedup"] = min(out[s]["map_speedup"] for s in ("seq0", "sweep_5000"))
+    return out
+
+
 @bench
 def depth_bake() -> dict:
     """Depth baking frames/s at the default profile's size and at 1920x1080, bytes per frame on disk, and

@@ -190,3 +190,36 @@ def test_pose_priors_put_the_model_in_the_flight_log_s_metres(tiny_build, tmp_pa
     assert rms < 2.0, rms
     C0 = np.array(schema.read_parquet(tiny_build.layout.poses_sfm, "poses").to_pydict()["centre"])
     assert float(np.sqrt(np.mean(np.sum((C0 - P) ** 2, 1)))) > 5 * rms
+
+
+def test_keyframes_map_a_quarter_and_register_the_rest_by_absolute_pose(tiny_build, tmp_path):
+    """With ``keyframe_step = 4`` the model holds every fourth frame; the other frames are registered to it by
+    their absolute poses, in the poses only, the last one (matched to no keyframe) through frames registered
+    before it. The poses' error against the truth after a Sim(3) fit: measured 0.054 % of the path with keyframes
+    against 0.063 % mapping every frame; the test allows the generality bar's 0.5 %. A step that is not a power of
+    two with quadratic matching is refused."""
+    from aatrack_build import quality
+    from aatrack_build.colmap import read_model
+    from aatrack_core.errors import StageError
+
+    _copy(tiny_build, tmp_path)
+    lay = _sfm_with(tiny_build, tmp_path, {"keyframe_step": 4}).layout
+    report = json.loads((lay.sfm / "report.json").read_text())
+    poses = schema.read_parquet(lay.poses_sfm, "poses").to_pydict()
+    rec = read_model(lay.sfm / "model")
+    in_model = {im.name for im in rec.images.values() if im.has_pose}
+    assert report["keyframes"] == 10 and report["registered"] == 40 and report["registered_by_absolute_pose"] == 30
+    assert in_model == set(poses["image_name"][::4]) and all(poses["registered"])
+    for n, o, e in zip(poses["image_name"], poses["observations"], poses["reproj_error"]):
+        if n not in in_model:
+            assert o >= 30 and e < 2.0
+    assert {"map", "register"} <= set(json.loads((lay.sfm / "timing.json").read_text())["s_per_frame"])
+    truth = np.array(schema.read_parquet(lay.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])
+    S = np.array(poses["centre"])
+    s, R, t = quality.align(S, truth, True)
+    path = float(np.sum(np.linalg.norm(np.diff(truth, axis=0), axis=1)))
+    err = 100 * float(np.sqrt(np.mean(np.sum((s * S @ R.T + t - truth) ** 2, 1)))) / path
+    print(f"keyframes: camera error {err:.3f} % of the path")
+    assert err <= 0.5
+    with pytest.raises(StageError, match="power of two"):
+        _sfm_with(tiny_build, tmp_path, {"keyframe_step": 3})
