@@ -125,7 +125,8 @@ class Config:
     1 -> 3, ground-normal misses 0 -> 2. The focal length, weakly held by flat ground, is refined from a quarter
     of the frames and lands elsewhere (5001 -1.3 -> +3.5 % of the truth, 5103 +2.7 -> +5.6 %, 5106 -2.5 ->
     +2.0 %); a final bundle adjustment with every frame's inliers added did not bring it back (5002: -0.7 ->
-    -4.9 %)."""
+    -4.9 %), nor did the GPS and altitude as pose priors (5001 +3.6 %, 5103 +6.1 %, 5106 -0.7 % with a +3.2 %
+    scale error)."""
     keyframes_min_registered: float = 0.98
     """... the check's bar on the registered fraction."""
     seed: int = 0
