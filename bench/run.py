@@ -325,9 +325,9 @@ def depth_bake() -> dict:
 
 @bench
 def tracker_speed() -> dict:
-    """Tracker steps per second per variant and appearance model on BENCH_SEQ (frames and depth grids decoded
-    beforehand, so decode excluded; 'decode included' adds the measured JPEG and depth decode time per frame),
-    one process, median of three rounds."""
+    """Tracker steps per second per variant and appearance model over every object of BENCH_SEQ (frames and
+    depth grids decoded beforehand, so decode excluded; 'decode included' adds the measured JPEG and depth decode
+    time per frame), one process, median of three rounds."""
     import cv2
     import numpy as np
 
@@ -336,7 +336,7 @@ def tracker_speed() -> dict:
     from aatrack_track.sequence import Sequence
 
     seq = Sequence(mf.load(BENCH_SEQ), Path(__file__).resolve().parent.parent / "build")
-    objs = seq.objects()[:6]
+    objs = seq.objects()  # every object: the rate depends on how often the target is hidden (re-detection)
     frames = sorted({int(f) for o in objs for f in seq.object(o)["frames"]})
     t0 = time.perf_counter()
     for f in frames:
@@ -349,7 +349,8 @@ def tracker_speed() -> dict:
     for f in frames:
         seq.image(f)
     decode += depth_decode
-    out = {"decode_ms_per_frame": round(1000 * decode, 2), "of_which_depth_ms": round(1000 * depth_decode, 2)}
+    out = {"objects": len(objs), "decode_ms_per_frame": round(1000 * decode, 2),
+           "of_which_depth_ms": round(1000 * depth_decode, 2)}
     rates: dict[tuple[str, str], list[tuple[int, float]]] = {}
     for _ in range(3):  # rounds over every variant side by side; the median round is reported (the machine is shared)
         for app in ("dcf", "deep"):
