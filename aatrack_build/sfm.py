@@ -115,13 +115,13 @@ class Config:
     absolute pose (``colmap.register_to_model``); 1 maps every frame. With ``quadratic_overlap`` the step must be a
     power of two (the sequential matcher pairs frames 1, 2, 4, 8, ... apart; keyframes three apart had no
     matches). Where the keyframes do not hold (fewer than ``keyframes_min_registered`` of the frames registered),
-    every frame is mapped. Measured on the same features and matches (prototype, one run each, this 2-core
-    machine), every frame -> keyframes 4 apart: seq0's first 300 frames 146.7 s -> 16.9 s (8.7x), camera error
-    0.045 -> 0.025 % of the path; sweep variant 5000 (200 frames) 34.5 s -> 3.9 s (8.8x), 0.395 -> 0.156 %
-    (``make bench`` sfm_mapping measures it again). Off by default all the same: on 16 sweep variants rebuilt
-    with step 4 (5000-5007, 5100-5107) the shape held (camera error median 0.215 -> 0.152 % on the tune half,
-    0.070 -> 0.073 held out) but the metric frame did not: scale misses of the 2 % bar 1 -> 4 (5001 +1.2 ->
-    -3.1 %, 5103 -1.9 -> -4.0 %, 5106 -0.2 -> +8.4 %; 5107 missed before), metric camera error misses
+    every frame is mapped. ``python -m bench.run sfm_mapping`` (same features and matches, one run, this 2-core
+    machine), every frame -> keyframes 4 apart: seq0's first 300 frames 1.363 -> 0.066 s per frame (20.5x), camera
+    error 0.045 -> 0.025 % of the path; sweep variant 5000 (200 frames) 0.321 -> 0.029 s (11.1x), 0.417 -> 0.165 %.
+    The step 4 was chosen on those two and reported on the 16 sweep variants 5000-5007 and 5100-5107 (5000 among
+    them). Off by default all the same: rebuilt with step 4 the shape held (camera error median 0.215 -> 0.152 %
+    on the tune half, 0.070 -> 0.073 held out) but the metric frame did not: scale misses of the 2 % bar 1 -> 4
+    (5001 +1.2 -> -3.1 %, 5103 -1.9 -> -4.0 %, 5106 -0.2 -> +8.4 %; 5107 missed before), metric camera error misses
     1 -> 3, ground-normal misses 0 -> 2. The focal length, weakly held by flat ground, is refined from a quarter
     of the frames and lands elsewhere (5001 -1.3 -> +3.5 % of the truth, 5103 +2.7 -> +5.6 %, 5106 -2.5 ->
     +2.0 %); a final bundle adjustment with every frame's inliers added did not bring it back (5002: -0.7 ->

@@ -122,7 +122,7 @@ def synth_render() -> dict:
 def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres) -> dict:
     import numpy as np
 
-    from aatrack_build import colmap, quality, sfm
+    from aatrack_build import colmap, sfm
 
     cfg = sfm.Config()
     db = work / "database.db"
@@ -155,17 +155,12 @@ def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres) -> dict:
             if ours else colmap.MapOptions(threads=2, defaults=True)
         rec, _ = colmap.largest(colmap.incremental_map(db, image_dir, work / "maps", opt))
         t["map"] = time.perf_counter() - t0
-    ps = colmap.poses(rec) if rec else {}
-    reg = [n in ps for n in names]
+    centres = {n: v["centre"] for n, v in (colmap.poses(rec) if rec else {}).items()}
     out = {f"{k}_s_per_frame": round(v / len(names), 4) for k, v in t.items()}
     out["total_s"] = round(sum(t.values()), 2)
-    out["registered_fraction"] = round(float(np.mean(reg)), 4)
-    if sum(reg) >= 3:
-        S = np.array([ps[n]["centre"] for n, r in zip(names, reg) if r])
-        T = truth_centres[np.array(reg)]
-        s, R, tt = quality.align(S, T, True)
-        path = float(np.sum(np.linalg.norm(np.diff(truth_centres, axis=0), axis=1)))
-        out["camera_error_sim3_pct_of_path"] = round(100 * float(np.sqrt(np.mean(np.sum((s * S @ R.T + tt - T) ** 2, 1)))) / path, 4)
+    out["registered_fraction"] = round(float(np.mean([n in centres for n in names])), 4)
+    if len(centres) >= 3:
+        out["camera_error_sim3_pct_of_path"] = round(_sim3_error_pct(names, centres, truth_centres)[1], 4)
     return out
 
 

@@ -192,35 +192,37 @@ class Renderer:
             hit = hd["geom"] != INVALID_ID
             at = sub[hit]
             car_all[at] = (hd["prim"][hit] // CAR_TRIS).astype(np.int32)
-            nearer = hd["t"][hit] < depth[at]
-            j = at[nearer]
+            k = np.flatnonzero(hit)[hd["t"][hit] < depth[at]]  # cast rays whose vehicle hit is the nearer one
+            j = sub[k]
             car_vis[j] = car_all[j]
-            depth[j] = hd["t"][hit][nearer]
-            _put_rows(normal, j, _rows(_rows(hd["normal"], np.flatnonzero(hit)), np.flatnonzero(nearer)))
+            depth[j] = hd["t"][k]
+            _put_rows(normal, j, _rows(hd["normal"], k))
             geom[j] = 100
-            prim[j] = hd["prim"][hit][nearer]
+            prim[j] = hd["prim"][k]
         rgb = np.zeros((n, 3), np.float32)
 
         def surface(g):
+            """The pixels of geometry g, their rays' directions and the points they hit."""
             at = np.flatnonzero(geom == g)
-            return at, C32[None, :] + depth[at, None] * _rows(dirs, at)
+            d = _rows(dirs, at)
+            return at, d, C32[None, :] + depth[at, None] * d
 
         # ground
-        at, X = surface(self.g_ground)
+        at, d, X = surface(self.g_ground)
         if len(at):
-            ray_len = np.linalg.norm(_rows(dirs, at), axis=1)
-            cosi = np.abs(dirs[:, 2][at]) / ray_len
+            ray_len = np.linalg.norm(d, axis=1)
+            cosi = np.abs(d[:, 2]) / ray_len
             foot = depth[at] * ray_len / self.K[0, 0] / np.maximum(cosi, 0.05)
             order, colour = self._ground_colour(X, foot)
             _put_rows(rgb, at[order], colour)
         # trees
-        at, X = surface(self.g_trees)
+        at, _, X = surface(self.g_trees)
         if len(at):
             base = self.trees.colour[prim[at]] * 255
             d = self._detail(X[:, 0] + 0.6 * X[:, 2], X[:, 1] - 0.4 * X[:, 2], 0.06)
             _put_rows(rgb, at, base * (0.55 + 0.9 * d[:, None]))
         # buildings
-        at, X = surface(self.g_build)
+        at, _, X = surface(self.g_build)
         if len(at):
             base = self.buildings.colour[prim[at]] * 255
             kind = self.buildings.kind[prim[at]]
