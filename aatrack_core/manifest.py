@@ -186,8 +186,8 @@ def build_config(cls: type, overrides: dict[str, Any], where: str):
         try:
             if t is float and isinstance(v, int):
                 v = float(v)
-            elif typing.get_origin(t) is tuple and isinstance(v, list):
-                v = tuple(v)
+            elif isinstance(v, list) and any(typing.get_origin(a) is tuple for a in (t, *typing.get_args(t))):
+                v = tuple(v)  # a tuple field, or an optional one
             if t in (int, float, str, bool) and not isinstance(v, t):
                 raise TypeError
         except TypeError:

@@ -3,11 +3,14 @@
 The contract every appearance model follows (open for learned trackers such as
 ATOM/DiMP): ``init(image, box)``; ``score(image, centre, size) -> ScoreMap``
 (a dense similarity map over a search area around ``centre``, its mapping from
-map cells to image pixels, the best box and a confidence); ``update(image,
-centre, size)`` learns at a position the caller chooses — the particle filters
-override the model's own maximum with their estimate. Each takes an optional
-``mask`` (an array over the image, at its resolution or a coarser one, 1 where
-a pixel may be used, 0 where it may not): the 3d filter masks the structure
+map cells to image pixels, the best box and a confidence), optionally searched
+over given relative ``scales`` only; ``score_many`` does several search areas of
+one image at once; ``update(image, centre, size)`` learns at a position the
+caller chooses — the particle filters override the model's own maximum with
+their estimate. Each takes an optional ``mask`` (an array over the image, or
+anything with its ``shape`` that slices and converts like one, at the image's
+resolution or a coarser one, 1 where a pixel may be used, 0 where it may not):
+the 3d filter masks the structure
 that stands in front of the object, so an occluder is neither learnt nor
 matched. A model may declare the score-map peak it typically shows on its
 target (``params.typical_peak``); the particle filters' flat-score and
@@ -112,6 +115,14 @@ def _cell_index(h: int, w: int, cell: int) -> np.ndarray:
     return idx
 
 
+@lru_cache(maxsize=4)
+def _bin_offsets(bins: int, nn: int) -> np.ndarray:
+    """Start of each signed orientation bin's unsigned histogram in the pooled array ((bin mod bins) x nn)."""
+    off = ((np.arange(2 * bins) % bins) * nn).astype(np.int32)
+    off.flags.writeable = False
+    return off
+
+
 def features(patch: np.ndarray, cell: int = 4, bins: int = 9) -> np.ndarray:
     """(C, n/cell, n/cell) float32: HOG-like histograms of unsigned gradient orientation (bins channels,
     magnitude-weighted, pooled over cell x cell pixels), grey level and CIELAB colour; zero-mean per channel."""
@@ -120,20 +131,23 @@ def features(patch: np.ndarray, cell: int = 4, bins: int = 9) -> np.ndarray:
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     mag, ang = cv2.cartToPolar(gx, gy)  # angle in [0, 2 pi), to about 0.3 degrees
-    a = ang.ravel() * np.float32(bins / np.pi)  # [0, 2 bins): fold to unsigned orientation
-    np.subtract(a, bins, out=a, where=a >= bins)
+    a = ang.ravel() * np.float32(bins / np.pi)  # [0, 2 bins]: signed orientation in bins
     lo = a.astype(np.int32)  # truncation is floor here (a >= 0)
-    np.minimum(lo, bins - 1, out=lo)
+    np.minimum(lo, 2 * bins - 1, out=lo)
     frac = a - lo
     n = patch.shape[0] // cell
     nn = n * n
-    # pool the magnitude into (bin, cell row, cell col), split linearly between the two nearest bins
+    # pool the magnitude into (bin, cell row, cell col), split linearly between the two nearest unsigned bins; the
+    # last bin's upper neighbour is bin 0, pooled into an extra bin and added after (the same sums in the same
+    # order as indexing bin 0 directly, without a second pass over the pixels to find them)
     c_idx = _cell_index(patch.shape[0], patch.shape[1], cell)
-    i_lo = lo * nn + c_idx
-    i_hi = np.where(lo == bins - 1, c_idx, i_lo + nn)
+    i_lo = _bin_offsets(bins, nn)[lo] + c_idx
     m = mag.ravel()
     w_hi = m * frac
-    hog = np.bincount(i_lo, m - w_hi, bins * nn) + np.bincount(i_hi, w_hi, bins * nn)
+    hog = np.bincount(i_lo, m - w_hi, bins * nn)
+    hi = np.bincount(i_lo + nn, w_hi, (bins + 1) * nn)
+    hi[:nn] += hi[bins * nn:]
+    hog += hi[:bins * nn]
     pooled = (hog.reshape(bins, n, n) / (cell * cell)).astype(np.float32)
     norm = np.sqrt(np.sum(np.square(pooled), axis=0)) + 0.05
     lab = cv2.cvtColor(cv2.resize(p, (n, n), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2Lab)  # colour of the cell
@@ -209,11 +223,20 @@ class DCF:
         return cv2.resize(self._mask_patch(mask, image, centre, side), (self.n, self.n), interpolation=cv2.INTER_AREA)
 
     def _feat(self, image, centre, side, mask=None):
-        w = self.window * _inside(image.shape, centre, side, self.n) * self._usable(mask, image, centre, side)
-        return _rfft2(self._feature_map(self._patch(image, centre, side)) * w)
+        return self._feats(image, [(centre, side, mask)])[0]
+
+    def _feats(self, image, areas) -> list[np.ndarray]:
+        """Windowed, transformed feature maps of search areas (centre, side, mask), one batch of patches."""
+        maps = self._feature_maps([self._patch(image, c, side) for c, side, _ in areas])
+        return [_rfft2(f * (self.window * _inside(image.shape, c, side, self.n) * self._usable(mask, image, c, side)))
+                for f, (c, side, mask) in zip(maps, areas)]
 
     def _feature_map(self, patch):
         return features(patch)
+
+    def _feature_maps(self, patches) -> list[np.ndarray]:
+        """Feature maps of several patches (a model that batches does it here)."""
+        return [self._feature_map(p) for p in patches]
 
     def init(self, image: np.ndarray, box, mask=None) -> None:
         x, y, w, h = box
@@ -253,17 +276,32 @@ class DCF:
         R = sfft.irfft2((self.A * X).sum(0) / self.B, s=(self.n, self.n), axes=(-2, -1))
         return np.fft.fftshift(R) / self.peak0
 
-    def score(self, image: np.ndarray, centre=None, size=None, mask=None) -> ScoreMap:
-        centre = self.centre if centre is None else np.asarray(centre, float)
-        size = self.size if size is None else np.asarray(size, float)
-        best = None
-        for sc in self.p.scales:
-            side = self.p.search_scale * np.sqrt(size[0] * size[1]) * sc
-            s = self._respond(self._feat(image, centre, side, mask)).astype(np.float32)
-            pk = float(s.max())
-            if best is None or pk > best[0]:
-                best = (pk, s, side, sc)
-        pk, s, side, sc = best
+    def score(self, image: np.ndarray, centre=None, size=None, mask=None, scales=None) -> ScoreMap:
+        """The score map around centre (default: the last position) for a target of size (default: the last
+        size), searched over ``scales`` (default: the preset's)."""
+        centre = self.centre if centre is None else centre
+        size = self.size if size is None else size
+        return self.score_many(image, [centre], [size], [mask], scales)[0]
+
+    def score_many(self, image: np.ndarray, centres, sizes, masks, scales=None) -> list[ScoreMap]:
+        """Score maps of several search areas of one image, their patches extracted as one batch."""
+        scales = self.p.scales if scales is None else tuple(scales)
+        sides = [self.p.search_scale * np.sqrt(sz[0] * sz[1]) for sz in map(np.asarray, sizes)]
+        X = self._feats(image, [(np.asarray(c, float), side * sc, m)
+                                for c, side, m in zip(centres, sides, masks) for sc in scales])
+        out = []
+        for k, (centre, size, side) in enumerate(zip(centres, sizes, sides)):
+            best = None
+            for sc, x in zip(scales, X[k * len(scales):(k + 1) * len(scales)]):
+                s = self._respond(x).astype(np.float32)
+                pk = float(s.max())
+                if best is None or pk > best[0]:
+                    best = (pk, s, side * sc, sc)
+            out.append(self._score_map(np.asarray(centre, float), np.asarray(size, float), *best))
+        return out
+
+    def _score_map(self, centre, size, pk, s, side, sc) -> ScoreMap:
+        """The best scale's response -> the score map with its sub-cell peak, the scaled box and the confidence."""
         n = self.n
         i, j = np.unravel_index(np.argmax(s), s.shape)
         cell = side / n
@@ -316,13 +354,26 @@ class DeepDCF(DCF):
         self.to_tensor = effnet.to_tensor
 
     def _feature_map(self, patch):
+        return self._feature_maps([patch])[0]
+
+    batch = 1
+    """Patches per forward pass. Alone, on one CPU thread at 128 x 128, a patch cost 4.1 ms one by one, 3.2 ms in a
+    batch of 3, 5.4 ms in one of 8; in the tracker (seq1, every object, 3d) batches of 3 made the network's
+    element-wise layers twice as slow (their activations outgrow the cache) and the steps 20 % slower."""
+
+    def _feature_maps(self, patches):
+        """Forward passes over batches of the patches; each map normalised on its own."""
         torch = self.torch
+        out = []
         with torch.no_grad():
-            o = self.net.features(self.to_tensor(patch), 4)
-            a = o[2][0]
-            b = torch.nn.functional.interpolate(o[4], size=a.shape[-2:], mode="bilinear", align_corners=False)[0]
-            f = torch.cat([a / (a.std() + 1e-6), b / (b.std() + 1e-6)]).numpy()
-        return f - f.mean(axis=(1, 2), keepdims=True)
+            for i in range(0, len(patches), self.batch):
+                o = self.net.features(torch.cat([self.to_tensor(p) for p in patches[i:i + self.batch]]), 4)
+                a = o[2]
+                b = torch.nn.functional.interpolate(o[4], size=a.shape[-2:], mode="bilinear", align_corners=False)
+                for k in range(len(a)):
+                    f = torch.cat([a[k] / (a[k].std() + 1e-6), b[k] / (b[k].std() + 1e-6)]).numpy()
+                    out.append(f - f.mean(axis=(1, 2), keepdims=True))
+        return out
 
 
 APPEARANCE = {"dcf": (DCF, DCFParams()), "deep": (DeepDCF, DeepDCFParams())}

@@ -38,8 +38,8 @@ class MBConv(nn.Module):
     def forward(self, x):
         y = x
         if self.expand:
-            y = torch.clamp(self._bn0(self._expand_conv(y)), 0, 6)
-        y = torch.clamp(self._bn1(self._depthwise_conv(y)), 0, 6)
+            y = self._bn0(self._expand_conv(y)).clamp_(0, 6)
+        y = self._bn1(self._depthwise_conv(y)).clamp_(0, 6)
         y = self._bn2(self._project_conv(y))
         return x + y if self.skip else y
 
@@ -61,7 +61,7 @@ class EfficientNetLite0(nn.Module):
 
     def features(self, x, upto: int):
         """Output of block ``upto`` (0-based): block 2 -> stride 4, 24 ch; block 4 -> stride 8, 40 ch."""
-        x = torch.clamp(self._bn0(self._conv_stem(x)), 0, 6)
+        x = self._bn0(self._conv_stem(x)).clamp_(0, 6)
         outs = {}
         for i, b in enumerate(self._blocks[: upto + 1]):
             x = b(x)
@@ -82,7 +82,13 @@ def weights_path() -> str:
 
 @lru_cache(maxsize=1)
 def load() -> EfficientNetLite0:
+    """The network with the wheel's weights, its batch normalisations folded, for inference on one thread."""
     torch.set_num_threads(1)  # small inputs: threading costs more than it saves; runs go in parallel processes
+    return fuse_batch_norms(load_weights())
+
+
+def load_weights() -> EfficientNetLite0:
+    """A new network with the wheel's weights, as trained (batch normalisations in place), in eval mode."""
     m = EfficientNetLite0()
     sd = torch.load(weights_path(), map_location="cpu", weights_only=True)
     missing, unexpected = m.load_state_dict(sd, strict=False)
@@ -90,6 +96,25 @@ def load() -> EfficientNetLite0:
     if bad or [k for k in unexpected if not k.endswith("num_batches_tracked")]:
         raise RuntimeError(f"EfficientNet-Lite0 weights do not match the architecture: missing {bad[:3]}, unexpected {unexpected[:3]}")
     return m.eval()
+
+
+def fuse_batch_norms(m: EfficientNetLite0) -> EfficientNetLite0:
+    """Fold each batch normalisation into the convolution before it (inference only: the same function up to
+    rounding, one layer fewer to run; in the tracker the batch norms took a sixth of the network's time)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    def fold(owner, conv, bn):
+        setattr(owner, conv, fuse_conv_bn_eval(getattr(owner, conv), getattr(owner, bn)))
+        setattr(owner, bn, nn.Identity())
+
+    fold(m, "_conv_stem", "_bn0")
+    fold(m, "_conv_head", "_bn1")
+    for b in m._blocks:
+        if b.expand:
+            fold(b, "_expand_conv", "_bn0")
+        fold(b, "_depthwise_conv", "_bn1")
+        fold(b, "_project_conv", "_bn2")
+    return m
 
 
 def to_tensor(bgr: np.ndarray) -> torch.Tensor:

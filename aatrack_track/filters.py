@@ -96,7 +96,8 @@ class PF3DParams:
     0.487 / 0.514 -> 0.487 / 0.513, dcf 0.466 / 0.534 -> 0.470 / 0.527."""
     box_model_share: float = 0.25
     """The reported box's size is this share of the appearance model's size (its scale estimate carried at the
-    estimate's depth) and the rest the cuboid's box: the class's cuboid is a fixed guess at the car's shape, its
+    estimate's depth; with ``model_scales`` at the unit scale, the first box's size carried so) and the rest the
+    cuboid's box: the class's cuboid is a fixed guess at the car's shape, its
     heading lags a turn, and the model's scale is a noisy measurement of the car itself. It changes the reported
     box only (nothing the filter or the model use), so it was measured on the same five runs' frames, seq0 / seq1:
     cuboid alone deep 0.497 / 0.557, dcf 0.486 / 0.556; 0.25 deep 0.501 / 0.561, dcf 0.487 / 0.558; 0.5 deep
@@ -121,6 +122,19 @@ class PF3DParams:
     2.9 object sizes on seq0 / seq1; a constant turn rate 4.1 / 1.8). With four windows (one run, dcf):
     0.406 / 0.497 -> 0.422 / 0.511; four -> eight (five runs): 0.452 / 0.513 -> 0.452 / 0.517, twelve 0.452 /
     0.514."""
+    model_scales: tuple[float, ...] | None = (1.0,)
+    """Relative scales the appearance model searches at the prediction (None: its own scale search, three scales
+    for both models). The size at the prediction comes from the depth (the first box's size carried to the
+    prediction's distance), so a scale search only refines the size slowly (``_output``) and costs two of the
+    three feature extractions of every score map. Measured side by side on the same build (``aatrack track all
+    --variant 3d --runs 5``, f_final seq0 / seq1; the model's scales given back with ``--set
+    'model_scales=[0.96, 1.0, 1.04]' --set 'redetect_scales=[0.96, 1.0, 1.04]'``): the model's scales everywhere
+    dcf 0.496 / 0.518, deep 0.540 / 0.500 in 529 s; the unit scale here and in the windows dcf 0.496 / 0.513,
+    deep 0.537 / 0.512 in 267 s."""
+    redetect_scales: tuple[float, ...] | None = (1.0,)
+    """Relative scales the search windows score at (None: the appearance model's own). A window looks for the
+    object where it may have gone, its size there from the depth; eight windows of three scales each were 24
+    feature extractions a hidden frame."""
     redetect_radius_frac: float = 1.2
     """Particles within this fraction of the target size of a window's centre are covered by that window."""
     redetect_score: float = 0.8
@@ -366,6 +380,22 @@ def classify_visibility(ev: Evidence, was_hidden: bool, p: PF3DParams, typical: 
     return Vis.VISIBLE, reasons
 
 
+class DepthMask:
+    """The mask 1 where the structure depth is at least ``nearest`` (nothing in front), float32, computed only
+    where it is read: the appearance model reads the search area's cells and the whole mask only when structure
+    lies there (thresholding the whole grid for every score map took a twentieth of the 3d filter's time)."""
+
+    def __init__(self, structure_depth: np.ndarray, nearest: float):
+        self.sd, self.nearest = structure_depth, nearest
+        self.shape = structure_depth.shape
+
+    def __getitem__(self, key) -> np.ndarray:
+        return (self.sd[key] >= self.nearest).astype(np.float32)
+
+    def __array__(self, dtype=None, copy=None):
+        return self[...] if dtype is None else self[...].astype(dtype)
+
+
 class PF3D:
     """Particle filter on the ground plane with depth-based occlusion handling (SPEC §5).
 
@@ -475,7 +505,7 @@ class PF3D:
         puv, pz = self.seq.project(f, pred, self.hz)
         uv, z = self.seq.project(f, self.X[:, :2], self.hz)
         size = self.size_z / max(pz[0], 1e-3)
-        sm = self.m.score(img, puv[0], size, mask=self._mask(f, pz[0]))
+        sm = self.m.score(img, puv[0], size, mask=self._mask(f, pz[0]), scales=p.model_scales)
         d = self.seq.depth.at(f, uv)
         occ_p = np.isfinite(d) & (d < z - p.occlusion_margin_m)
         cl = clusters(uv, self.w, p.cluster_radius_frac * float(np.sqrt(size.prod())))
@@ -540,8 +570,7 @@ class PF3D:
         W, H = self.seq.size
         ok = visible & np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) \
             & (uv[:, 1] < H) & (np.linalg.norm(uv - pred_uv, axis=1) > p.redetect_radius_frac * sz)
-        need = p.redetect_score * typical_peak(self.m)
-        best = None
+        centres = []
         for _ in range(p.redetect_windows):
             idx = np.flatnonzero(ok)
             if not len(idx):
@@ -549,9 +578,15 @@ class PF3D:
             w = self.w[idx] + 1e-12
             cuv = uv[self.rng.choice(idx, p=w / w.sum())]
             ok &= np.linalg.norm(uv - cuv, axis=1) > p.redetect_radius_frac * sz
-            _, cz = self.seq.project(f, self.seq.to_ground(f, cuv, self.hz), self.hz)
-            size = self.size_z / max(cz[0], 1e-3)
-            sm = self.m.score(img, cuv, size, mask=self._mask(f, cz[0]))
+            centres.append(cuv)
+        if not centres:
+            return None
+        depths = [self.seq.project(f, self.seq.to_ground(f, c, self.hz), self.hz)[1] for c in centres]
+        sizes = [self.size_z / max(cz[0], 1e-3) for cz in depths]
+        maps = self.m.score_many(img, centres, sizes, [self._mask(f, cz[0]) for cz in depths], p.redetect_scales)
+        need = p.redetect_score * typical_peak(self.m)
+        best = None
+        for sm, cz, size in zip(maps, depths, sizes):
             if sm.confidence < need or (best is not None and sm.confidence <= best[0].confidence):
                 continue
             peak = sm.box[:2] + sm.box[2:] / 2
@@ -559,8 +594,8 @@ class PF3D:
         return best
 
     def _mask(self, f, z):
-        """Mask on the depth grid (float32, a cell per stride x stride pixels), 0 where structure is nearer than
-        depth z less the margin; None when there is none (or masking is off)."""
+        """Mask on the depth grid (a cell per stride x stride pixels), 0 where structure is nearer than depth z
+        less the margin; None when there is none (or masking is off)."""
         if not self.p.mask_structure or not np.isfinite(z):
             return None
         if self._sd[0] != f:  # the frame's structure depth, once per frame
@@ -570,7 +605,7 @@ class PF3D:
         _, sd, nearest = self._sd
         if nearest >= z - self.p.occlusion_margin_m:
             return None
-        return (sd >= z - self.p.occlusion_margin_m).astype(np.float32)
+        return DepthMask(sd, z - self.p.occlusion_margin_m)
 
     def _box_hidden(self, f, uv, z, size, n=5):
         """Fraction of the object's box (a grid of n x n points) behind structure nearer than the object."""

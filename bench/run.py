@@ -346,14 +346,18 @@ def tracker_speed() -> dict:
     decode += depth_decode
     out = {"objects": len(objs), "decode_ms_per_frame": round(1000 * decode, 2),
            "of_which_depth_ms": round(1000 * depth_decode, 2)}
+    # the 3d filter also as it was before it scored at the unit scale only (the appearance model's scale search at
+    # the prediction and in every search window), side by side
+    runs_of = {"original": ("original", ()), "2d": ("2d", ()), "3d": ("3d", ()),
+               "3d_model_scales": ("3d", (("model_scales", None), ("redetect_scales", None)))}
     rates: dict[tuple[str, str], list[tuple[int, float]]] = {}
     for _ in range(3):  # rounds over every variant side by side; the median round is reported (the machine is shared)
         for app in ("dcf", "deep"):
-            for v in ("original", "2d", "3d"):
+            for v, (variant, params) in runs_of.items():
                 n, t = 0, 0.0
                 for o in objs:
                     t0 = time.perf_counter()
-                    r = track_object(seq, o, v, app, 0)
+                    r = track_object(seq, o, variant, app, 0, params=params)
                     t += time.perf_counter() - t0
                     n += len(r["frames"])
                 rates.setdefault((app, v), []).append((n, t))

@@ -49,3 +49,13 @@ def test_car_crops_classify_as_road_vehicles():
 def test_feature_map_shapes():
     o = effnet.load().features(effnet.to_tensor(np.zeros((128, 128, 3), np.uint8)), 4)
     assert tuple(o[2].shape) == (1, 24, 32, 32) and tuple(o[4].shape) == (1, 40, 16, 16)
+
+
+def test_folded_batch_norms_give_the_trained_networks_features():
+    crops = [cv2.resize(c, (128, 128)) for c in _car_crops(8)]
+    x = torch.cat([effnet.to_tensor(c) for c in crops])
+    with torch.no_grad():
+        a, b = effnet.load_weights().features(x, 4), effnet.load().features(x, 4)
+    for k in (2, 4):  # the blocks the deep model reads; rounding only (measured: 1e-6 of the largest value)
+        assert float((a[k] - b[k]).abs().max()) <= 1e-4 * float(a[k].abs().max())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in effnet.load().modules())

@@ -97,3 +97,32 @@ def test_generated_sequences_are_scored_against_their_truth(tiny_build):
             Sequence(tiny_build.manifest, root, "truth")
     finally:
         (tiny_build.layout.truth / "hidden.parquet").rename(tiny_build.layout.truth / "object_frames.parquet")
+
+
+def test_score_maps_of_several_areas_at_once_are_each_areas_own():
+    rng = np.random.default_rng(2)
+    img = (rng.random((200, 300, 3)) * 255).astype(np.uint8)
+    m = DCF(DCFParams())
+    m.init(img, (100, 80, 30, 20))
+    centres, sizes = [np.array([115.0, 90.0]), np.array([60.0, 150.0])], [np.array([30.0, 20.0]), np.array([24.0, 16.0])]
+    mask = np.ones((100, 150), np.float32)
+    mask[40:60, 20:40] = 0
+    for scales in (None, (1.0,)):
+        many = m.score_many(img, centres, sizes, [None, mask], scales)
+        one = [m.score(img, c, s, mask=k, scales=scales) for c, s, k in zip(centres, sizes, [None, mask])]
+        for a, b in zip(many, one):
+            assert np.array_equal(a.scores, b.scores) and np.array_equal(a.box, b.box)
+    assert m.score(img, centres[0], sizes[0], scales=(1.0,)).box[2:] == pytest.approx(sizes[0])  # no scale step
+
+
+def test_the_depth_mask_reads_as_the_thresholded_grid():
+    from aatrack_track.filters import DepthMask
+
+    rng = np.random.default_rng(3)
+    sd = np.where(rng.random((100, 150)) < 0.1, rng.uniform(5, 30, (100, 150)), np.inf).astype(np.float32)
+    lazy, dense = DepthMask(sd, 18.0), (sd >= 18.0).astype(np.float32)
+    assert np.array_equal(np.asarray(lazy), dense) and np.array_equal(lazy[10:20, 30:50], dense[10:20, 30:50])
+    img = (rng.random((200, 300, 3)) * 255).astype(np.uint8)
+    m = DCF(DCFParams())
+    for c, side in (((150.0, 100.0), 60.0), ((20.0, 30.0), 90.0)):
+        assert np.array_equal(m._usable(lazy, img, np.array(c), side), m._usable(dense, img, np.array(c), side))
