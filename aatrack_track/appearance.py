@@ -95,9 +95,9 @@ class ScoreMap:
         c = (np.asarray(uv, float) - self.centre) / self.cell_px + n / 2
         x, y = c[:, 0], c[:, 1]
         ok = (x >= 0) & (y >= 0) & (x <= n - 1) & (y <= n - 1)
-        x0 = np.clip(np.floor(x).astype(int), 0, n - 2)
-        y0 = np.clip(np.floor(y).astype(int), 0, n - 2)
-        fx, fy = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
+        x0 = np.minimum(np.maximum(np.floor(x).astype(int), 0), n - 2)  # np.clip's values at under half its cost
+        y0 = np.minimum(np.maximum(np.floor(y).astype(int), 0), n - 2)
+        fx, fy = np.minimum(np.maximum(x - x0, 0), 1), np.minimum(np.maximum(y - y0, 0), 1)
         s = self.scores
         v = (s[y0, x0] * (1 - fx) * (1 - fy) + s[y0, x0 + 1] * fx * (1 - fy) + s[y0 + 1, x0] * (1 - fx) * fy
              + s[y0 + 1, x0 + 1] * fx * fy)

@@ -129,8 +129,8 @@ class PF3DParams:
     three feature extractions of every score map. Measured side by side on the same build (``aatrack track all
     --variant 3d --runs 5``, f_final seq0 / seq1; the model's scales given back with ``--set
     'model_scales=[0.96, 1.0, 1.04]' --set 'redetect_scales=[0.96, 1.0, 1.04]'``): the model's scales everywhere
-    dcf 0.496 / 0.518, deep 0.540 / 0.500 in 529 s; the unit scale here and in the windows dcf 0.496 / 0.513,
-    deep 0.537 / 0.512 in 267 s."""
+    dcf 0.496 / 0.518, deep 0.540 / 0.500 in 529 s; the unit scale in the windows only dcf 0.496 / 0.516, deep
+    0.541 / 0.500; the unit scale here and in the windows dcf 0.496 / 0.513, deep 0.537 / 0.512 in 267 s."""
     redetect_scales: tuple[float, ...] | None = (1.0,)
     """Relative scales the search windows score at (None: the appearance model's own). A window looks for the
     object where it may have gone, its size there from the depth; eight windows of three scales each were 24
@@ -157,6 +157,12 @@ class PF3DParams:
     object (occlusion_margin_m nearer than it): a tree over the first box was learnt as the target and held the
     filter (seq1 object 19, deep model: on the tree from the first step). One run, seq0 / seq1: dcf 0.429 / 0.514
     -> 0.453 / 0.530, deep 0.467 / 0.503 -> 0.472 / 0.516."""
+
+
+def wmean(a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted mean over the first axis (``np.average`` with weights, without its checks: called ten times a
+    step, those took a tenth of the 3d filter's time)."""
+    return np.dot(w, a) / w.sum()
 
 
 def stratified_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -189,14 +195,14 @@ def clusters(uv: np.ndarray, w: np.ndarray, radius: float, max_clusters: int = 6
 
 def cluster_summary(uv: np.ndarray, w: np.ndarray, cl: list[np.ndarray]) -> list[tuple[np.ndarray, float]]:
     """(weighted centre in pixels, total weight) of each cluster, for pictures and videos."""
-    return [(np.average(uv[c], axis=0, weights=w[c] + 1e-12), float(w[c].sum())) for c in cl if len(c)]
+    return [(wmean(uv[c], w[c] + 1e-12), float(w[c].sum())) for c in cl if len(c)]
 
 
 def closest_cluster(X: np.ndarray, w: np.ndarray, cl: list[np.ndarray], target: np.ndarray) -> np.ndarray:
     """The cluster (of positions X) whose weighted centre is closest to target. Only clusters holding at least a
     fraction (0.1, 0.3, 0.6) of the heaviest one's weight as candidates: deep 3d one run 0.467 / 0.503 -> 0.469 /
     0.504 at all three (left out)."""
-    return min(cl, key=lambda c: np.linalg.norm(np.average(X[c], axis=0, weights=w[c]) - target))
+    return min(cl, key=lambda c: np.linalg.norm(wmean(X[c], w[c]) - target))
 
 
 def typical_peak(model) -> float:
@@ -273,7 +279,7 @@ class PF2D:
                                                                "clusters": [], "occluded": False}
         self.X[:, :2] += self.X[:, 2:] + rng.normal(0, p.pos_noise_frac * sz, (n, 2))
         self.X[:, 2:] += rng.normal(0, p.vel_noise_frac * sz, (n, 2))
-        pred = np.average(self.X[:, :2], axis=0, weights=self.w)
+        pred = wmean(self.X[:, :2], self.w)
         sm = self.m.score(img, pred, self.size)
         if flat(sm, p.flat_peak * typical_peak(self.m), 1.0):  # target not visible: keep predicting
             self.est = pred
@@ -293,7 +299,7 @@ class PF2D:
             self.w = np.full(n, 1.0 / n)
         cl = clusters(self.X[:, :2], self.w, p.cluster_radius_frac * sz)
         best = closest_cluster(self.X[:, :2], self.w, cl, pred)
-        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
+        self.est = wmean(self.X[best, :2], self.w[best])
         self.size = sm.box[2:]
         conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
         self.m.update(img, self.est, self.size, conf)
@@ -484,12 +490,12 @@ class PF3D:
             vmax = max(p.occluded_speed_factor * self.speed_occ, p.heading_min_speed_m)
             sp = np.linalg.norm(self.X[:, 2:], axis=1, keepdims=True)
             self.X[:, 2:] *= np.minimum(1.0, vmax / np.maximum(sp, 1e-9))
-        pred = np.average(self.X[:, :2], axis=0, weights=self.w)
+        pred = wmean(self.X[:, :2], self.w)
         if not self._in_view(f, pred):
             # a prediction carried far out of view (a long occlusion): hold the particles where they were
             self.X = before
             self.X[:, 2:] = 0.0
-            pred = np.average(self.X[:, :2], axis=0, weights=self.w)
+            pred = wmean(self.X[:, :2], self.w)
         return pred
 
     def _in_view(self, f, xy) -> bool:
@@ -510,9 +516,9 @@ class PF3D:
         occ_p = np.isfinite(d) & (d < z - p.occlusion_margin_m)
         cl = clusters(uv, self.w, p.cluster_radius_frac * float(np.sqrt(size.prod())))
         euv, _ = self.seq.project(f, self.est, self.hz)
-        near = min(cl, key=lambda c: np.linalg.norm(np.average(uv[c], axis=0, weights=self.w[c]) - euv[0]))
+        near = min(cl, key=lambda c: np.linalg.norm(wmean(uv[c], self.w[c]) - euv[0]))
         return Evidence(sm=sm, pred=pred, puv=puv, pz=pz, size=size, uv=uv, occluded_particles=occ_p, clusters=cl,
-                        hidden_particles=float(np.average(occ_p[near], weights=self.w[near])),
+                        hidden_particles=float(wmean(occ_p[near], self.w[near])),
                         hidden_box=self._box_hidden(f, puv[0], pz[0], size),
                         flat=flat(sm, p.flat_peak * typical_peak(self.m), p.flat_spread),
                         score_at_prediction=float(sm.at(puv)[0]))
@@ -527,7 +533,7 @@ class PF3D:
         p, n = self.p, self.p.particles
         if self.v_clear is not None:
             self.X[:, 2:] = self.v_clear + self.rng.normal(0, p.vel_noise_m, (n, 2))
-        self.speed_occ = float(np.linalg.norm(np.average(self.X[:, 2:], axis=0, weights=self.w)))
+        self.speed_occ = float(np.linalg.norm(wmean(self.X[:, 2:], self.w)))
 
     def _coast(self, f, ev: Evidence, reasons):
         """HIDDEN: no measurement; the estimate is the prediction."""
@@ -544,7 +550,7 @@ class PF3D:
         idx = rng.choice(n, k, replace=False)
         half = sm.scores.shape[0] / 2 * sm.cell_px
         self.X[idx, :2] = self._search_ground(f, ev.puv[0], half, k)
-        self.X[idx, 2:] = np.average(self.X[:, 2:], axis=0, weights=self.w)
+        self.X[idx, 2:] = wmean(self.X[:, 2:], self.w)
         uv, _ = self.seq.project(f, self.X[:, :2], self.hz)
         self.w = self.w * likelihood(sm, uv, sz, p)
         self.w /= self.w.sum()
@@ -555,9 +561,9 @@ class PF3D:
             uv = uv[j]
         cl = clusters(uv, self.w, p.cluster_radius_frac * sz)
         best = closest_cluster(self.X[:, :2], self.w, cl, ev.pred)
-        self.est = np.average(self.X[best, :2], axis=0, weights=self.w[best])
+        self.est = wmean(self.X[best, :2], self.w[best])
         if vis is not Vis.PARTLY_HIDDEN:
-            v = np.average(self.X[best, 2:], axis=0, weights=self.w[best])
+            v = wmean(self.X[best, 2:], self.w[best])
             self.v_clear = v if self.v_clear is None else p.velocity_memory * self.v_clear + (1 - p.velocity_memory) * v
         return self._output(f, sm, self.est, vis, reasons, particles=uv, clusters=cluster_summary(uv, self.w, cl))
 
@@ -655,7 +661,7 @@ class PF3D:
                 if np.linalg.norm(d) > self.p.heading_min_speed_m * (f - old[0][0]):
                     self.yaw = float(np.arctan2(d[1], d[0]))
         elif self.X is not None:
-            v = np.average(self.X[:, 2:], axis=0, weights=self.w)
+            v = wmean(self.X[:, 2:], self.w)
             if np.linalg.norm(v) > self.p.heading_min_speed_m:
                 self.yaw = float(np.arctan2(v[1], v[0]))
         if self.yaw is None:
