@@ -130,7 +130,9 @@ class PF3DParams:
     --variant 3d --runs 5``, f_final seq0 / seq1; the model's scales given back with ``--set
     'model_scales=[0.96, 1.0, 1.04]' --set 'redetect_scales=[0.96, 1.0, 1.04]'``): the model's scales everywhere
     dcf 0.496 / 0.518, deep 0.540 / 0.500 in 529 s; the unit scale in the windows only dcf 0.496 / 0.516, deep
-    0.541 / 0.500; the unit scale here and in the windows dcf 0.496 / 0.513, deep 0.537 / 0.512 in 267 s."""
+    0.541 / 0.500; the unit scale here and in the windows dcf 0.496 / 0.513, deep 0.537 / 0.512 in 267 s. On the
+    fourth sweep (5300-5303, untouched by any choice; ``aatrack track sweep --variant 3d --runs 2``), pooled: the
+    model's scales dcf 0.666, deep 0.670 in 109 s; the unit scale dcf 0.667, deep 0.674 in 62 s."""
     redetect_scales: tuple[float, ...] | None = (1.0,)
     """Relative scales the search windows score at (None: the appearance model's own). A window looks for the
     object where it may have gone, its size there from the depth; eight windows of three scales each were 24
