@@ -235,7 +235,7 @@ class DCF:
         return features(patch)
 
     def _feature_maps(self, patches) -> list[np.ndarray]:
-        """Feature maps of several patches (a model that batches does it here)."""
+        """Feature maps of several patches (a model that batches its forward passes overrides this)."""
         return [self._feature_map(p) for p in patches]
 
     def init(self, image: np.ndarray, box, mask=None) -> None:
@@ -354,26 +354,17 @@ class DeepDCF(DCF):
         self.to_tensor = effnet.to_tensor
 
     def _feature_map(self, patch):
-        return self._feature_maps([patch])[0]
-
-    batch = 1
-    """Patches per forward pass. Alone, on one CPU thread at 128 x 128, a patch cost 4.1 ms one by one, 3.2 ms in a
-    batch of 3, 5.4 ms in one of 8; in the tracker (seq1, every object, 3d) batches of 3 made the network's
-    element-wise layers twice as slow (their activations outgrow the cache) and the steps 20 % slower."""
-
-    def _feature_maps(self, patches):
-        """Forward passes over batches of the patches; each map normalised on its own."""
+        """Block 2 and block 4 (upsampled), each normalised by its spread; zero-mean per channel. One patch per
+        forward pass: on one CPU thread at 128 x 128 a patch alone cost 4.1 ms and 3.2 ms in a batch of 3, but in
+        the tracker (seq1, every object, 3d) batches of 3 made the network's element-wise layers twice as slow (their
+        activations outgrow the cache) and the steps 20 % slower."""
         torch = self.torch
-        out = []
         with torch.no_grad():
-            for i in range(0, len(patches), self.batch):
-                o = self.net.features(torch.cat([self.to_tensor(p) for p in patches[i:i + self.batch]]), 4)
-                a = o[2]
-                b = torch.nn.functional.interpolate(o[4], size=a.shape[-2:], mode="bilinear", align_corners=False)
-                for k in range(len(a)):
-                    f = torch.cat([a[k] / (a[k].std() + 1e-6), b[k] / (b[k].std() + 1e-6)]).numpy()
-                    out.append(f - f.mean(axis=(1, 2), keepdims=True))
-        return out
+            o = self.net.features(self.to_tensor(patch), 4)
+            a = o[2][0]
+            b = torch.nn.functional.interpolate(o[4], size=a.shape[-2:], mode="bilinear", align_corners=False)[0]
+            f = torch.cat([a / (a.std() + 1e-6), b / (b.std() + 1e-6)]).numpy()
+        return f - f.mean(axis=(1, 2), keepdims=True)
 
 
 APPEARANCE = {"dcf": (DCF, DCFParams()), "deep": (DeepDCF, DeepDCFParams())}

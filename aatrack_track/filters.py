@@ -518,7 +518,7 @@ class PF3D:
         occ_p = np.isfinite(d) & (d < z - p.occlusion_margin_m)
         cl = clusters(uv, self.w, p.cluster_radius_frac * float(np.sqrt(size.prod())))
         euv, _ = self.seq.project(f, self.est, self.hz)
-        near = min(cl, key=lambda c: np.linalg.norm(wmean(uv[c], self.w[c]) - euv[0]))
+        near = closest_cluster(uv, self.w, cl, euv[0])
         return Evidence(sm=sm, pred=pred, puv=puv, pz=pz, size=size, uv=uv, occluded_particles=occ_p, clusters=cl,
                         hidden_particles=float(wmean(occ_p[near], self.w[near])),
                         hidden_box=self._box_hidden(f, puv[0], pz[0], size),
