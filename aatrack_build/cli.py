@@ -348,13 +348,12 @@ def main() -> None:
     except (typer.Abort, KeyboardInterrupt):
         console.print("Aborted.")
         sys.exit(130)
-    except Exception as e:  # click usage errors
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
+    except Exception as e:  # usage errors: typer's own copy of click raises its own classes, so match by name
+        kinds = {c.__name__ for c in type(e).__mro__}
+        if "ClickException" in kinds:
             e.show()
             sys.exit(e.exit_code)
-        if isinstance(e, click.exceptions.Exit):
+        if "Exit" in kinds:
             sys.exit(e.exit_code)
         raise
 

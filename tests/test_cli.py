@@ -29,3 +29,6 @@ def test_status_and_errors_from_the_shell(tmp_path):
     r = subprocess.run([sys.executable, "-m", "aatrack_build.cli", "build", "auair_track_seq0", "--root", str(tmp_path)],
                        capture_output=True, text=True)
     assert r.returncode == 1 and "is a template" in r.stderr
+    for argv, what in ((["track", "tiny", "--nope"], "No such option: --nope"), (["nosuchcmd"], "No such command")):
+        r = subprocess.run([sys.executable, "-m", "aatrack_build.cli", *argv], capture_output=True, text=True)
+        assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
