@@ -5,9 +5,13 @@ observations (vehicles), points near any camera centre (threshold relative to
 the flight height), then statistical outliers (10 neighbours, keep mean
 neighbour distances inside d_avg ± σ_lim with σ_lim = k·std), fit the ground
 plane with RANSAC (the lowest plane with support, inlier distance from the
-points' triangulation noise), drop points below it. Then metric scale: from camera height above
-the plane against the reported altitude; without one from the GPS track's length; without either
-from the vehicles' sizes (``scale``); heading and position from GPS where there is any (else the
+points' triangulation noise). Then the local ground (``aatrack_core.ground``):
+a smooth height field fitted to the points over that plane, the plane moved to
+the field's mean (on relief the largest flat patch RANSAC finds is a hillside's
+tangent), and the field fitted again in metres; points below it are dropped.
+Metric scale: from camera height above the plane against the reported altitude;
+without one from the GPS track's length; without either from the vehicles'
+sizes (``scale``); heading and position from GPS where there is any (else the
 ground frame's x axis is arbitrary and there is no geo-reference).
 """
 
@@ -23,10 +27,12 @@ from aatrack_core import manifest as mf
 from aatrack_core import schema
 from aatrack_core.errors import StageError
 from aatrack_core.geometry import qvec_to_rotmat, rotmat_to_qvec
+from aatrack_core.ground import FLAT, Ground
+from aatrack_core.ground import fit as fit_ground
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info
 
-CODE = ("aatrack_build.colmap", "aatrack_build.vehicle_mask", "aatrack_build.scale", "aatrack_core.o3d")
+CODE = ("aatrack_core.ground", "aatrack_build.colmap", "aatrack_build.vehicle_mask", "aatrack_build.scale", "aatrack_core.o3d")
 EARTH_R = 6378137.0
 
 
@@ -82,6 +88,22 @@ class Config:
     max_cameras_below: float = 0.01
     """Fail when more than this fraction of the registered cameras lie below the ground plane: a camera under the
     ground means one plane does not describe the scene (or the model is bent)."""
+    local_ground: bool = True
+    """Fit a smooth height field to the ground on top of the plane (``aatrack_core.ground``): the plane is the
+    ground frame's z = 0, the field the ground's height above it, so terrain that is not one plane (a long flight,
+    a slope, a bent model) keeps its depth maps, tracks and filter on the ground. On a flat scene it fits a few
+    centimetres of noise."""
+    surface_cell_m: float = 10.0
+    """Node spacing of the height field: the ground a vehicle drives on bends over tens of metres, and a node must
+    see ground points around it (shorter cells follow hedges, kerbs and the noise of a few points)."""
+    surface_smooth: float = 0.1
+    """Weight of the field's bending (second differences of neighbouring nodes) against the points, per point of
+    a node's mean count: 0.1 followed 2 m of relief over 200 m to 2-4 cm RMS and kept a flat ground flat to
+    1 cm, with 3,000-20,000 points (clumped, noise 5-30 cm, a third as many tree points above); 0.3 lagged the
+    relief (10 cm), 0.03 followed the noise (synthetic points; ``tests/core/test_ground.py`` holds the case)."""
+    surface_start_band_m: float = 3.0
+    """The field's first rounds take points this far from the plane, narrowing to the plane's inlier distance:
+    relief beyond the plane's inlier distance is reached, and trees and roofs, metres up, are not."""
     min_vehicle_boxes: int = 30
     """The vehicles' sizes give the scale (when no flight data does) only from at least this many boxes: one box's
     scale errs by about 5 % (the quartiles' spread on generated sequences), and the median of 30 by about 1 %."""
@@ -139,6 +161,11 @@ def statistical_mask(xyz: np.ndarray, k: int, sigma_k: float) -> np.ndarray:
     return np.abs(di - di.mean()) <= lim
 
 
+def _relief(ground: Ground) -> list[float]:
+    """The height field's 5th and 95th percentile heights above the plane (metres)."""
+    return [float(np.percentile(ground.z, 5)), float(np.percentile(ground.z, 95))]
+
+
 def enu(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) -> np.ndarray:
     """Local east/north metres from latitude/longitude (equirectangular; fine over a few km)."""
     return np.column_stack([np.deg2rad(lon - lon0) * EARTH_R * np.cos(np.deg2rad(lat0)), np.deg2rad(lat - lat0) * EARTH_R])
@@ -184,25 +211,28 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if use.sum() >= 10:
         p2 = refine_weighted(xyz[live][use], noise[live][use])
         plane = p2 if p2[:3] @ plane[:3] > 0 else -p2
+    if cfg.local_ground and live.sum() >= 10:
+        # the plane RANSAC finds is the largest flat patch; on relief that is a hillside's tangent, tilted and off
+        # the mean height: the ground frame's z = 0 is re-levelled to the mean plane of the whole ground
+        alt0 = np.array(frames["altitude_m"], float)[reg]
+        hc0 = C @ plane[:3] + plane[3]
+        ok0 = np.isfinite(alt0) & (alt0 > 1.0) & (hc0 > 0)
+        s0 = float(np.median(alt0[ok0] / hc0[ok0])) if ok0.sum() >= 3 else 30.0 / h_med
+        plane, sup = level_with_ground(plane, xyz[live], s0, threshold, cfg)
+        use = sup & np.isfinite(noise[live])
     if cfg.level_horizon and use.sum() >= 10:
         plane = fuse_level_horizon(plane, xyz[live][use], noise[live][use], poses, cfg.horizon_roll_sigma_deg)
     inlier = np.zeros(len(xyz), bool)
     inlier[np.flatnonzero(live)[inl_live]] = True
     ratio = float(inl_live.mean())
     height_sfm = xyz @ plane[:3] + plane[3]
-    status[live & (height_sfm < -cfg.below_ground_frac * h_med)] = "below_ground"
-    if ratio < cfg.min_inlier_ratio:
+    if ratio < cfg.min_inlier_ratio and not cfg.local_ground:
         raise StageError(f"ground plane fits badly: {100 * ratio:.1f} % of {int(live.sum())} points are inliers "
                          f"(< {100 * cfg.min_inlier_ratio:.0f} %); the scene may not be flat or the cloud is noisy. "
                          f"Try a larger ransac_threshold_frac (now {cfg.ransac_threshold_frac}).")
 
     # ground frame: z = plane normal
-    n = plane[:3]
-    e1 = np.cross([0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0], n)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
-    B = np.stack([e1, e2, n])  # sfm -> plane coordinates (right-handed, z up)
-    p0 = -plane[3] * n  # a point on the plane
+    B, p0 = plane_basis(plane)  # sfm -> plane coordinates (right-handed, z up), a point on the plane
 
     # metric scale: reported altitude vs height above the plane, else the GPS track, else the vehicles' sizes
     hc = C @ plane[:3] + plane[3]
@@ -264,10 +294,25 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     sim3[:3, :3] = s * R
     sim3[:3, 3] = t
     xyz_g = s * xyz @ R.T + t
+    ground = FLAT
+    if cfg.local_ground and live.sum() >= 10:
+        ground, _ = fit_ground(xyz_g[live], cfg.surface_cell_m, s * threshold, cfg.surface_start_band_m,
+                               cfg.surface_smooth)
+    height_m = ground.above(xyz_g)
+    if cfg.local_ground:  # the ground's support is the points on the height field
+        inlier = live & (np.abs(height_m) <= s * threshold)
+        ratio = float(inlier[live].mean())
+        height_sfm = height_m / s
+        if ratio < cfg.min_inlier_ratio:
+            raise StageError(f"the ground fits badly: {100 * ratio:.1f} % of {int(live.sum())} points lie on it "
+                             f"(< {100 * cfg.min_inlier_ratio:.0f} %; the local ground, within "
+                             f"{s * threshold:.2f} m of a {cfg.surface_cell_m:g} m height field); the cloud is noisy "
+                             f"or the ground is not in view")
+    status[live & (height_m < -cfg.below_ground_frac * s * h_med)] = "below_ground"
     counts = {k: int((status == k).sum()) for k in ("kept", "vehicle", "near_camera", "statistical", "below_ground")}
 
     schema.write_parquet({
-        "point_id": pts["point_id"], "xyz_sfm": xyz, "xyz": xyz_g, "height_m": s * height_sfm,
+        "point_id": pts["point_id"], "xyz_sfm": xyz, "xyz": xyz_g, "height_m": height_m,
         "rgb": pts["rgb"].astype(np.int16), "error": pts["error"], "track_length": pts["track_length"],
         "status": list(status), "ground_inlier": inlier, "frame_span": pts["frame_span"],
     }, "points", layout.points)
@@ -291,9 +336,11 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "scale": s, "scale_gps": scale_gps, "scale_altitude": s_alt, "scale_vehicles": veh,
         "scale_source": source, "R": R.tolist(), "t": t.tolist(), "sim3": sim3.tolist(), "geo_reference": geo,
         "gps_residual_rms_m": gps_res, "altitude_residual_rms_m": alt_res, "counts": counts,
+        "ground_surface": ground.to_json(), "ground_relief_m": _relief(ground),
     }, "ground_plane", layout.ground_plane)
     info(f"  points kept {counts['kept']}, vehicle {counts['vehicle']}, near camera {counts['near_camera']}, "
-         f"statistical {counts['statistical']}, below ground {counts['below_ground']}; plane inliers {100 * ratio:.1f} %; scale {s:.4f} m/unit "
+         f"statistical {counts['statistical']}, below ground {counts['below_ground']}; plane inliers {100 * ratio:.1f} %; "
+         f"ground relief {_relief(ground)[0]:+.2f} to {_relief(ground)[1]:+.2f} m; scale {s:.4f} m/unit "
          f"from {source} (GPS {scale_gps:.4f}, vehicles {veh['scale']:.4f} from {veh['boxes']} boxes, quartiles "
          f"±{veh['iqr_pct']:.1f} %); GPS residual {gps_res:.2f} m")
     return layout.ground_plane
@@ -318,6 +365,45 @@ def point_noise(obs: dict, pts: dict, poses: dict, xyz: np.ndarray) -> np.ndarra
     Z = 0.5 * (np.linalg.norm(xyz[ok] - C[a], axis=1) + np.linalg.norm(xyz[ok] - C[b], axis=1))
     out[ok] = Z ** 2 * np.maximum(pts["error"][ok], 0.3) / (f * np.maximum(B, 1e-9))
     return out
+
+
+def plane_basis(plane: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows e1, e2, n (SfM -> plane coordinates, right-handed, z along the normal) and a point on the plane."""
+    n = plane[:3]
+    e1 = np.cross([0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0], n)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(n, e1), n]), -plane[3] * n
+
+
+def level_with_ground(plane: np.ndarray, xyz: np.ndarray, s0: float, threshold: float,
+                      cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The plane moved to the mean of the local ground, and the points that lie on that ground.
+
+    The height field is fitted over the plane (at the provisional scale s0, metres per model unit: the
+    altitude's, else a guess; it sets only the field's cell and band), and the new plane is the least-squares
+    plane through its nodes that have ground points near them: each area of ground counts once, however many
+    features it gave. On flat ground the nodes lie within noise of the old plane and it barely moves."""
+    B, p0 = plane_basis(plane)
+    P = s0 * (xyz - p0) @ B.T
+    g, support = fit_ground(P, cfg.surface_cell_m, s0 * threshold, cfg.surface_start_band_m, cfg.surface_smooth)
+    if support.sum() < 10:
+        return plane, support
+    ny, nx = g.z.shape
+    i = np.clip(np.rint((P[support, 0] - g.x0) / g.cell).astype(int), 0, nx - 1)
+    j = np.clip(np.rint((P[support, 1] - g.y0) / g.cell).astype(int), 0, ny - 1)
+    seen = np.zeros(g.z.shape, bool)
+    seen[j, i] = True
+    jj, ii = np.nonzero(seen)
+    if len(jj) < 3:
+        return plane, support
+    A = np.column_stack([g.x0 + g.cell * ii, g.y0 + g.cell * jj, np.ones(len(ii))])
+    a, b, c = np.linalg.lstsq(A, g.z[jj, ii], rcond=None)[0]
+    # z = a x + b y + c in plane coordinates, Y = s0 B (X - p0): the same plane in the SfM frame
+    n_p = np.array([-a, -b, 1.0])
+    n_sfm = B.T @ n_p
+    d_sfm = -c / s0 - n_sfm @ p0
+    k = np.linalg.norm(n_sfm)
+    return np.r_[n_sfm / k, d_sfm / k], support
 
 
 def fuse_level_horizon(plane: np.ndarray, xyz: np.ndarray, noise: np.ndarray, poses: dict,

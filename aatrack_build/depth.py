@@ -1,6 +1,7 @@
 """Stage ``depth``: bake a depth map approximation for every registered frame.
 
-The ground is dense and exact: pixel -> ground plane (SPEC eqs. 4-6). Above it,
+The ground is dense and exact: pixel -> ground plane (SPEC eqs. 4-6), or the local
+height field on it (``aatrack_core.ground``). Above it,
 the filtered cloud's above-ground points are clustered (DBSCAN) and each
 cluster becomes a solid convex hull (trees, buildings), written as
 ``depth/structure.ply`` and ray-cast per frame with Open3D; points seen in only two
@@ -32,10 +33,11 @@ from aatrack_core import schema
 from aatrack_core.depth import ground_depth
 from aatrack_core.fsutil import publish, remove
 from aatrack_core.geometry import intrinsics_matrix, pixel_rays, qvec_to_rotmat
+from aatrack_core.ground import FLAT, Ground
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info, progress
 
-CODE = ("aatrack_core.depth", "aatrack_core.o3d", "aatrack_build.stereo", "aatrack_build.vehicle_mask")
+CODE = ("aatrack_core.depth", "aatrack_core.ground", "aatrack_core.o3d", "aatrack_build.stereo", "aatrack_build.vehicle_mask")
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,7 @@ class Config:
     grid_width: int = 480
     """Rays per image row; stride = ceil(image width / grid_width) pixels per cell."""
     min_height_m: float = 1.0
-    """Points higher than this above the plane are structure."""
+    """Points higher than this above the ground (the local height field) are structure."""
     cluster_eps_m: float = 1.0
     """DBSCAN neighbour distance: structure points closer than this belong to one object."""
     cluster_min_points: int = 5
@@ -130,18 +132,19 @@ def inputs(layout: Layout, m: mf.Manifest, cfg: Config) -> list[Path]:
     return [layout.detections, *(images / n for n in names)]
 
 
-def structure_mesh(xyz: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, int]:
+def structure_mesh(xyz: np.ndarray, cfg: Config, height: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Solid surfaces for the structure above the ground: one convex hull per DBSCAN cluster of above-ground points.
 
     Tree canopies and buildings are close to convex, so a hull makes a canopy solid where the sparse cloud
     has only its surface points; separate trees stay separate as long as their points are further than
-    ``cluster_eps_m`` apart. Returns vertices, triangles and the number of clusters.
+    ``cluster_eps_m`` apart. ``height``: the points' heights above the ground (default their z, a flat ground).
+    Returns vertices, triangles and the number of clusters.
     """
     from scipy.spatial import ConvexHull, QhullError
 
     from aatrack_core.o3d import o3d
 
-    above = xyz[:, 2] > cfg.min_height_m
+    above = (xyz[:, 2] if height is None else np.asarray(height)) > cfg.min_height_m
     S = xyz[above]
     if len(S) < 4:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0
@@ -186,20 +189,22 @@ def structure_mesh(xyz: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray
     return np.vstack(V).astype(np.float32), np.vstack(F).astype(np.int32), n
 
 
-def structure_points(layout: Layout, cfg: Config) -> np.ndarray:
-    """The cloud's kept points seen in at least ``min_track_length`` images."""
-    pts = schema.read_parquet(layout.points, "points", columns=["xyz", "status", "track_length"]).to_pydict()
+def structure_points(layout: Layout, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The cloud's kept points seen in at least ``min_track_length`` images, and their heights above the ground."""
+    pts = schema.read_parquet(layout.points, "points", columns=["xyz", "height_m", "status", "track_length"]).to_pydict()
     use = (np.array(pts["status"]) == "kept") & (np.array(pts["track_length"]) >= cfg.min_track_length)
-    return np.array(pts["xyz"]).reshape(-1, 3)[use]
+    return np.array(pts["xyz"]).reshape(-1, 3)[use], np.array(pts["height_m"], float)[use]
 
 
 class Baker:
-    """Bakes one frame's depth grid from the structure mesh and the ground plane."""
+    """Bakes one frame's depth grid from the structure mesh and the ground."""
 
-    def __init__(self, V: np.ndarray, F: np.ndarray, cfg: Config, K: np.ndarray, width: int, height: int):
+    def __init__(self, V: np.ndarray, F: np.ndarray, cfg: Config, K: np.ndarray, width: int, height: int,
+                 ground: Ground = FLAT):
         from aatrack_core.o3d import RayScene
 
         self.cfg = cfg
+        self.ground = ground
         self.stride = int(np.ceil(width / cfg.grid_width))
         s = self.stride
         self.gw, self.gh = int(np.ceil(width / s)), int(np.ceil(height / s))
@@ -222,7 +227,7 @@ class Baker:
         """The frame's grid: depth, structure and valid cells; with the frame's ``image`` the structure's edges
         are refined on it (``refine_structure``)."""
         C = -R.T @ t
-        zg = ground_depth(self.K, R, t, self.uv)
+        zg = ground_depth(self.K, R, t, self.uv, self.ground)
         ground = np.where(np.isfinite(zg), zg, np.inf).astype(np.float32)
         depth, struct = ground, np.zeros(len(ground), bool)
         shp = (self.gh, self.gw)
@@ -283,10 +288,11 @@ class StereoStructure:
     that barely moves) still get the structure the others saw."""
 
     def __init__(self, layout: Layout, m: mf.Manifest, frames: dict, poses: dict, K: np.ndarray, cfg: Config,
-                 max_height_m: float = np.inf):
+                 max_height_m: float = np.inf, ground: Ground = FLAT):
         from . import stereo, vehicle_mask
 
         self.cfg = cfg
+        self.ground = ground
         self.max_height_m = max_height_m
         self.p = stereo.StereoParams()
         self.K = K
@@ -315,7 +321,7 @@ class StereoStructure:
         from . import stereo, vehicle_mask
 
         nan = np.full(len(self.uv), np.nan)
-        zg = ground_depth(self.K, self.R[i], self.t[i], self.uv)
+        zg = ground_depth(self.K, self.R[i], self.t[i], self.uv, self.ground)
         rng = float(np.nanmedian(np.where(zg > 0, zg, np.nan)))
         j = stereo.partner(i, self.C, self.axes, self.reg, rng, self.p)
         if j is None:
@@ -324,8 +330,8 @@ class StereoStructure:
                                  self.uv, self.p)
         X = (self.rays * z[:, None] - self.t[i]) @ self.R[i]
         with np.errstate(invalid="ignore"):
-            keep = (z > 0) & (z < zg - self.p.sigma_k * sig) & (X[:, 2] > self.cfg.min_height_m) \
-                & (X[:, 2] < self.max_height_m)
+            h = self.ground.above(np.where(np.isfinite(X), X, 0.0))
+            keep = (z > 0) & (z < zg - self.p.sigma_k * sig) & (h > self.cfg.min_height_m) & (h < self.max_height_m)
         keep &= ~vehicle_mask.inside(self.boxes, np.full(len(self.uv), i), self.uv)
         if self.cfg.stereo_erode_cells:  # block matching fattens the nearer side of every edge by about a block
             import cv2
@@ -393,22 +399,24 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
     frames = schema.read_parquet(layout.frames, "frames").to_pydict()
     poses = schema.read_parquet(layout.poses, "poses").to_pydict()
-    S_pts = structure_points(layout, cfg)
-    V, F, n_clusters = structure_mesh(S_pts, cfg)
+    S_pts, S_h = structure_points(layout, cfg)
+    ground = Ground.load(layout.ground_plane)
+    V, F, n_clusters = structure_mesh(S_pts, cfg, S_h)
     W, Hh = frames["width"][0], frames["height"][0]
     reg = [i for i, r in enumerate(poses["registered"]) if r]
     i0 = reg[0]
     K = intrinsics_matrix(poses["fx"][i0], poses["fy"][i0], poses["cx"][i0], poses["cy"][i0])
     n_voxels = 0
     if cfg.stereo:
-        top = float(np.percentile(S_pts[:, 2], 99.5)) if len(S_pts) >= 20 else np.inf
-        fused = StereoStructure(layout, m, frames, poses, K, cfg, max_height_m=top + cfg.stereo_height_margin_m)
+        top = float(np.percentile(S_h, 99.5)) if len(S_pts) >= 20 else np.inf
+        fused = StereoStructure(layout, m, frames, poses, K, cfg, max_height_m=top + cfg.stereo_height_margin_m,
+                                ground=ground)
         Vv, Fv, n_voxels = fused.voxel_mesh()
         V, F = np.vstack([V, Vv]).astype(np.float32), np.vstack([F, Fv + len(V)]).astype(np.int32)
-    baker = Baker(V, F, cfg, K, W, Hh)
+    baker = Baker(V, F, cfg, K, W, Hh, ground)
 
     work = layout.work("depth")
-    key = hashlib.sha256(json.dumps([asdict(cfg), _sha(layout.poses), _sha(layout.points)]).encode()).hexdigest()
+    key = hashlib.sha256(json.dumps([asdict(cfg), _sha(layout.poses), _sha(layout.points), _sha(layout.ground_plane)]).encode()).hexdigest()
     if work.exists() and (not (work / "key").exists() or (work / "key").read_text() != key):
         shutil.rmtree(work)
     (work / "maps").mkdir(parents=True, exist_ok=True)

@@ -57,12 +57,58 @@ def reconstruction(layout: Layout) -> dict:
     }
 
 
-def depth(layout: Layout, every: int = 1) -> dict:
-    """Depth maps against truth depth: ground AbsRel, structure recall, false structure on pure ground."""
+def _terrain(layout: Layout):
+    """The generator's relief (truth/ground.json), or the flat datum."""
+    from aatrack_core.ground import FLAT, Ground
+
+    p = layout.truth / "ground.json"
+    return Ground.from_json(json.loads(p.read_text())) if p.exists() else FLAT
+
+
+def ground_shape(layout: Layout) -> dict:
+    """The built ground (plane and height field) against the true terrain, its scale taken out: the build's ground
+    frame is mapped onto the truth's by the similarity of the camera centres, and at every point the cloud gave the
+    ground (``ground_inlier``) the built ground's height is compared with the true terrain's under it. Also the
+    plane alone (z = 0 of the ground frame), the ground the build had without the height field."""
+    from aatrack_core.ground import Ground
+
+    truth = schema.read_parquet(layout.truth / "poses.parquet", "truth_poses").to_pydict()
+    gnd = schema.read_parquet(layout.poses, "poses").to_pydict()
+    reg = np.array(gnd["registered"])
+    # the rotation from the cameras' orientations (a straight path's centres leave its roll free), then the scale
+    # and shift from their centres
+    M = sum(qvec_to_rotmat(qt).T @ qvec_to_rotmat(qb) for qt, qb in zip(np.array(truth["qvec"])[reg],
+                                                                           np.array(gnd["qvec"])[reg]))
+    U, _, Vt = np.linalg.svd(M)
+    R_ = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    G, T = np.array(gnd["centre"])[reg], np.array(truth["centre"])[reg]
+    Gc, Tc = G - G.mean(0), T - T.mean(0)
+    s_ = float(np.sum(Tc * (Gc @ R_.T)) / np.sum(Gc * Gc))
+    t_ = T.mean(0) - s_ * R_ @ G.mean(0)
+    pts = schema.read_parquet(layout.points, "points", columns=["xyz", "ground_inlier"]).to_pydict()
+    xyz = np.array(pts["xyz"]).reshape(-1, 3)[np.array(pts["ground_inlier"], bool)]
+    built = Ground.load(layout.ground_plane)
+    terrain = _terrain(layout)
+    out = {}
+    for name, X in (("local", built.lift(xyz[:, :2])), ("plane", Ground().lift(xyz[:, :2])), ("points", xyz)):
+        e = terrain.above(s_ * X @ R_.T + t_)
+        # the mean is the whole model's height offset (a focal length off by 1 % puts the ground 1 % of the
+        # altitude too deep); the spread about it is the ground's shape
+        out[f"{name}_offset_m"] = float(np.mean(e))
+        out[f"{name}_shape_rms_m"] = float(np.std(e))
+        out[f"{name}_shape_p95_m"] = float(np.percentile(np.abs(e - e.mean()), 95))
+    out["ground_points"] = int(len(xyz))
+    return out
+
+
+def depth(layout: Layout, every: int = 1, rescale: float = 1.0) -> dict:
+    """Depth maps against truth depth: ground AbsRel, structure recall, false structure on pure ground.
+    ``rescale``: the built depths are divided by it first (1 + the scale error: the maps' geometry alone)."""
     from aatrack_core.depth import DepthMaps
 
     cam = json.loads((layout.truth / "camera.json").read_text())
     tp = schema.read_parquet(layout.truth / "poses.parquet", "truth_poses").to_pydict()
+    terrain = _terrain(layout)
     dm = DepthMaps(layout.depth, cache_frames=2)
     st = cam["depth_stride"]
     rel, s_hit, s_tot, g_false, g_tot = [], 0, 0, 0, 0
@@ -78,11 +124,12 @@ def depth(layout: Layout, every: int = 1) -> dict:
         R = qvec_to_rotmat(tp["qvec"][f])
         C = np.array(tp["centre"][f])
         ray = np.column_stack([(uv[:, 0] - cam["cx"]) / cam["fx"], (uv[:, 1] - cam["cy"]) / cam["fy"], np.ones(len(uv))])
-        z_world = C[2] + dt.ravel() * (ray @ R)[:, 2]
+        Xw = C + dt.ravel()[:, None] * (ray @ R)
+        z_world = terrain.above(Xw)  # height above the true ground
         ok = (dt.ravel() > 0) & ~veh.ravel()
         ground = ok & (z_world < 0.15)
         struct = ok & (z_world >= 2.0)
-        ours = dm.at(f, uv)
+        ours = dm.at(f, uv) / rescale
         g = dm.grid(f)
         s = g["stride"]
         ci = np.clip((uv[:, 0] // s).astype(int), 0, g["depth"].shape[1] - 1)

@@ -27,7 +27,8 @@ from aatrack_core import manifest as mf
 from aatrack_core import schema
 from aatrack_core.depth import DepthMaps
 from aatrack_core.fsutil import atomic_write_text
-from aatrack_core.geometry import cuboid_corners, intrinsics_matrix, pixel_to_plane, project, qvec_to_rotmat
+from aatrack_core.geometry import cuboid_corners, intrinsics_matrix, project, qvec_to_rotmat
+from aatrack_core.ground import FLAT, Ground
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info, progress
 from aatrack_core.vehicles import CLASS_DIMS
@@ -256,7 +257,10 @@ def import_rows(path: Path, raw: list[dict], frames: dict, cams: "Cameras", cfg:
 
 
 class Cameras:
-    def __init__(self, poses: dict):
+    """The registered cameras over the ground (the plane and its local height field)."""
+
+    def __init__(self, poses: dict, ground: Ground = FLAT):
+        self.ground = ground
         self.ok = np.array(poses["registered"])
         self.R = [qvec_to_rotmat(q) if r else None for q, r in zip(poses["qvec"], poses["registered"])]
         self.t = [np.array(t) for t in poses["tvec"]]
@@ -264,13 +268,18 @@ class Cameras:
                   zip(poses["fx"], poses["fy"], poses["cx"], poses["cy"])]
 
     def to_ground(self, f: int, uv: np.ndarray, height: float) -> np.ndarray:
-        X, _ = pixel_to_plane(self.K[f], self.R[f], self.t[f], uv, (0.0, 0.0, 1.0, height))
+        """Ground positions (N, 2) of pixels whose rays meet the surface ``height`` above the ground."""
+        X, _ = self.ground.intersect(self.K[f], self.R[f], self.t[f], uv, height)
         return X[:, :2]
 
     def box_of(self, f: int, xy: np.ndarray, yaw: float, dims) -> tuple[np.ndarray, float]:
         """Projected box (x, y, w, h) of a cuboid on the ground and the z-depth of its centre."""
-        uv, _ = project(self.K[f], self.R[f], self.t[f], cuboid_corners(xy, yaw, dims))
-        _, zc = project(self.K[f], self.R[f], self.t[f], np.array([[xy[0], xy[1], dims[2] / 2]]))
+        z0 = float(self.ground.height(np.asarray(xy, float)[None])[0])
+        corners = cuboid_corners(xy, yaw, dims)
+        if z0:
+            corners = corners + np.array([0.0, 0.0, z0])
+        uv, _ = project(self.K[f], self.R[f], self.t[f], corners)
+        _, zc = project(self.K[f], self.R[f], self.t[f], np.array([[xy[0], xy[1], z0 + dims[2] / 2]]))
         lo, hi = uv.min(0), uv.max(0)
         return np.r_[lo, hi - lo], float(zc[0])
 
@@ -505,7 +514,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     frames = schema.read_parquet(layout.frames, "frames").to_pydict()
     det = schema.read_parquet(layout.detections, "detections").to_pydict()
     poses = schema.read_parquet(layout.poses, "poses").to_pydict()
-    cams = Cameras(poses)
+    cams = Cameras(poses, Ground.load(layout.ground_plane))
     depth = DepthMaps(layout.depth, cache_frames=4)
     W, H = frames["width"][0], frames["height"][0]
     if m.source.tracks or m.source.target:
@@ -738,7 +747,7 @@ def _cuboid_depth(cams: "Cameras", f: int, centres: np.ndarray, yaw: float, dims
     d = np.where(np.abs(d) < 1e-12, 1e-12, d)
     C = -R.T @ t
     P = np.atleast_2d(centres)
-    o = (C[None, :] - np.column_stack([P, np.zeros(len(P))])) @ Rz.T  # camera centre in each object's axes
+    o = (C[None, :] - cams.ground.lift(P)) @ Rz.T  # camera centre in each object's axes
     inv = 1.0 / d
     t1 = (lo[None, None, :] - o[:, None, :]) * inv[None]
     t2 = (hi[None, None, :] - o[:, None, :]) * inv[None]

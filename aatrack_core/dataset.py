@@ -23,7 +23,8 @@ from . import manifest as mf
 from . import schema
 from .depth import DepthMaps
 from .errors import AatrackError
-from .geometry import intrinsics_matrix, pixel_to_plane, qvec_to_rotmat
+from .geometry import intrinsics_matrix, qvec_to_rotmat
+from .ground import FLAT, Ground
 from .layout import Layout
 
 _DEFAULT_ROOT = Path(__file__).resolve().parent.parent / "build"
@@ -51,6 +52,7 @@ class BuiltSequence:
         self._poses = schema.read_parquet(self.layout.poses, "poses").to_pydict()
         self._tracks = None
         self._depth = None
+        self._ground = None
         _, self.image_dir = mf.input_paths(self.manifest, self.layout)
 
     def __len__(self) -> int:
@@ -86,10 +88,18 @@ class BuiltSequence:
         return self._depth.at(self._check(f), np.asarray(uv, float))
 
     def ground_point(self, f: int, uv, height: float = 0.0) -> np.ndarray:
-        """Where pixels' rays meet the plane z = height (ground frame, metres)."""
+        """Where pixels' rays meet the surface ``height`` metres above the ground (ground frame, metres): the plane
+        z = height, or the local height field raised by it (``aatrack_core.ground``)."""
         p = self.pose(f)
-        X, _ = pixel_to_plane(p.K, p.R, p.t, np.atleast_2d(np.asarray(uv, float)), (0.0, 0.0, 1.0, height))
+        X, _ = self.ground.intersect(p.K, p.R, p.t, np.atleast_2d(np.asarray(uv, float)), height)
         return X
+
+    @property
+    def ground(self) -> Ground:
+        if self._ground is None:
+            gp = self.layout.ground_plane
+            self._ground = Ground.load(gp) if gp.exists() else FLAT
+        return self._ground
 
     def _all_tracks(self) -> dict:
         if self._tracks is None:

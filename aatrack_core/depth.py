@@ -2,8 +2,9 @@
 
 A frame's NPZ holds the composite z-depth on a grid (pixel centres at
 stride·i + stride/2), a structure mask and a validity mask. Where the grid cell
-is ground, the reader recomputes depth exactly from the ground plane and the
-frame's pose, so ground depth is exact at any pixel; structure uses the grid.
+is ground, the reader recomputes depth exactly from the ground (the plane, and the
+local height field on it, ``aatrack_core.ground``) and the frame's pose, so ground
+depth is exact at any pixel; structure uses the grid.
 """
 
 from __future__ import annotations
@@ -15,13 +16,19 @@ import numpy as np
 
 from . import schema
 from .geometry import intrinsics_matrix, qvec_to_rotmat
+from .ground import FLAT, Ground
 
 
 class DepthMaps:
     """``DepthMaps(layout.depth).at(frame, uv)`` -> z-depth in metres (NaN where unknown)."""
 
-    def __init__(self, folder: Path, cache_frames: int = 8):
+    def __init__(self, folder: Path, cache_frames: int = 8, ground: Ground | None = None):
+        """``ground``: the build's local ground; by default the one in ``ground_plane.json`` beside the folder."""
         self.folder = Path(folder)
+        if ground is None:
+            gp = self.folder.parent / "ground_plane.json"
+            ground = Ground.load(gp) if gp.exists() else FLAT
+        self.ground = ground
         idx = schema.read_parquet(self.folder / "depth_index.parquet", "depth_index").to_pydict()
         self.index = {f: i for i, f in enumerate(idx["frame"])}
         self.rows = idx
@@ -64,17 +71,20 @@ class DepthMaps:
         out = g["depth"][ri, ci].copy()
         ground = ~g["structure"][ri, ci]
         if ground.any():
-            out[ground] = ground_depth(g["K"], g["R"], g["t"], uv[ground])
+            out[ground] = ground_depth(g["K"], g["R"], g["t"], uv[ground], self.ground)
         out[~(inside & g["valid"][ri, ci])] = np.nan
         return out
 
 
-def ground_depth(K: np.ndarray, R: np.ndarray, t: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """z-depth of the ground plane z = 0 (ground frame) at pixels uv: SPEC eqs. 4-6.
+def ground_depth(K: np.ndarray, R: np.ndarray, t: np.ndarray, uv: np.ndarray, ground: Ground = FLAT) -> np.ndarray:
+    """z-depth of the ground at pixels uv: the plane z = 0 (ground frame) in closed form, SPEC eqs. 4-6, or the
+    local height field on it (``Ground.intersect``).
 
     With the plane n_c·X = d_c in camera coordinates, z_c = f d_c / (a_c x_i + b_c y_i + c_c f)
     for image coordinates (x_i, y_i) relative to the principal point (fx and fy handled separately).
     """
+    if not ground.flat:
+        return ground.intersect(K, R, t, uv)[1]
     n_c = R @ np.array([0.0, 0.0, 1.0])  # plane normal in camera coordinates
     d_c = float(n_c @ t)  # n_w·X_w = 0  ->  n_c·(X_c - t) = 0  ->  n_c·X_c = n_c·t
     x = (uv[:, 0] - K[0, 2]) / K[0, 0]

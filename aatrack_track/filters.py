@@ -648,7 +648,10 @@ class PF3D:
                                                              "state": vis.value, "reasons": reasons}
 
     def _cuboid_box(self, f, xy, yaw):
-        uv, z = project(self.seq.K[f], self.seq.R[f], self.seq.t[f], cuboid_corners(xy, yaw, self.dims))
+        corners = cuboid_corners(xy, yaw, self.dims)
+        if not self.seq.ground.flat:
+            corners[:, 2] += self.seq.ground.height(np.asarray(xy, float)[None])[0]
+        uv, z = project(self.seq.K[f], self.seq.R[f], self.seq.t[f], corners)
         if not (z > 0.5).all():
             return None
         return uv.max(0) - uv.min(0)

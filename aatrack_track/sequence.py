@@ -11,7 +11,8 @@ from aatrack_core import manifest as mf
 from aatrack_core import schema
 from aatrack_core.depth import DepthMaps
 from aatrack_core.errors import AatrackError
-from aatrack_core.geometry import intrinsics_matrix, pixel_to_plane, project, qvec_to_rotmat
+from aatrack_core.geometry import intrinsics_matrix, project, qvec_to_rotmat
+from aatrack_core.ground import Ground
 from aatrack_core.layout import Layout
 
 
@@ -54,7 +55,8 @@ class Sequence:
         grid = schema.read_parquet(lay.depth_index, "depth_index", columns=["grid_width", "grid_height"]).to_pydict()
         cells = max(max(grid["grid_width"]) * max(grid["grid_height"]), 1)
         n = int(min(len(self.frames["frame"]), max(16, 1.5e9 // (6 * cells))))  # float32 depth + two masks
-        self.depth = DepthMaps(lay.depth, cache_frames=n)
+        self.ground = Ground.load(lay.ground_plane)
+        self.depth = DepthMaps(lay.depth, cache_frames=n, ground=self.ground)
         _, self.image_dir = mf.input_paths(manifest, lay)
         self.size = (self.frames["width"][0], self.frames["height"][0])
         self._cache: dict[int, np.ndarray] = {}
@@ -107,12 +109,15 @@ class Sequence:
             "class_id": self.tracks["class_id"][idx[0]],
         }
 
-    # camera helpers (ground frame)
+    # camera helpers (ground frame; heights are above the local ground)
     def to_ground(self, f: int, uv: np.ndarray, height: float) -> np.ndarray:
-        X, _ = pixel_to_plane(self.K[f], self.R[f], self.t[f], np.atleast_2d(uv), (0.0, 0.0, 1.0, height))
+        X, _ = self.ground.intersect(self.K[f], self.R[f], self.t[f], np.atleast_2d(uv), height)
         return X[:, :2]
 
     def project(self, f: int, xy: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
         xy = np.atleast_2d(xy)
-        X = np.column_stack([xy, np.full(len(xy), height)])
+        if self.ground.flat:
+            X = np.column_stack([xy, np.full(len(xy), height)])
+        else:
+            X = self.ground.lift(xy, height)
         return project(self.K[f], self.R[f], self.t[f], X)

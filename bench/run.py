@@ -286,7 +286,8 @@ def depth_bake() -> dict:
     lay = p.layout
     poses = schema.read_parquet(lay.poses, "poses").to_pydict()
     cfg = depth.Config()
-    V, F, _ = depth.structure_mesh(depth.structure_points(lay, cfg), cfg)
+    xyz, height = depth.structure_points(lay, cfg)
+    V, F, _ = depth.structure_mesh(xyz, cfg, height)
     reg = [i for i, r in enumerate(poses["registered"]) if r][:60]
     out = {}
     for w, h in ((960, 540), (1920, 1080)):

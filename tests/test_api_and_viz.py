@@ -23,7 +23,7 @@ def test_notebook_api_in_a_few_lines(tiny_build):
     x, y, w, h = (rows[k][0] for k in ("x", "y", "w", "h"))
     z = s.depth(20, [[x + w / 2, y + h]])
     X = s.ground_point(20, [[x + w / 2, y + h]])
-    assert np.isfinite(z[0]) and abs(X[0, 2]) < 1e-9
+    assert np.isfinite(z[0]) and abs(s.ground.above(X)[0]) < 1e-3  # on the local ground
     zc = (pose.R @ X[0] + pose.t)[2]
     assert z[0] == pytest.approx(zc, rel=1e-6) or z[0] < zc  # ground, or structure in front of it
     one = s.track(rows["track_id"][0])

@@ -69,6 +69,11 @@ class Config:
     building_density: float = 1.0
     stop_go_fraction: float = 0.15
     """Fraction of moving vehicles that stop once along the way (traffic, a crossing) besides the yield line."""
+    relief_m: float = 0.0
+    """Terrain: the ground rises and falls by up to this much about the datum z = 0 (0: flat; the fields of the
+    generated sequences seq0, seq1 and the sweep are flat). Trees, buildings and vehicles stand on it."""
+    relief_wavelength_m: float = 200.0
+    """... in smooth waves about this long (three plane waves of random directions, 0.7-1.4 times it)."""
     frames: int = 120
     """Number of frames (5 fps)."""
     fps: float = 5.0
@@ -187,8 +192,10 @@ class World:
         rng = np.random.default_rng(cfg.seed)
         E = cfg.scene_extent_m
         self.lay = scene.make_layout(rng, E, cfg.scene, cfg.tree_density, cfg.building_density)
-        self.trees = scene.tree_mesh(self.lay, rng)
-        self.buildings = scene.building_mesh(self.lay, rng)
+        self.terrain = scene.terrain(np.random.default_rng([cfg.seed, 4]), cfg.relief_m, cfg.relief_wavelength_m,
+                                     E + 60.0)
+        self.trees = scene.on_terrain(scene.tree_mesh(self.lay, rng), self.terrain)
+        self.buildings = scene.on_terrain(scene.building_mesh(self.lay, rng), self.terrain)
         self.detail = scene._noise(rng, (512, 512), ((16, 1.0), (64, 0.7), (256, 0.5)))
         self.times = np.arange(cfg.frames) / cfg.fps
         T = self.times[-1] if cfg.frames > 1 else 1.0
@@ -233,7 +240,7 @@ class World:
             else:
                 x, y, yaw = v.pose
             if np.hypot(x - C[0], y - C[1]) < 160:
-                out.append((v.oid, v.dims, v.colour, x, y, yaw))
+                out.append((v.oid, v.dims, v.colour, x, y, yaw, float(self.terrain.height([[x, y]])[0])))
         return out
 
     def name(self, i: int) -> str:
@@ -264,7 +271,7 @@ def render_frame(world: World, renderer, i: int, work: Path) -> None:
     sl_all = ndimage.find_objects(full + 1, max_label=n) if n else []
     rows = []
     H, W = cfg.height, cfg.width
-    for k, (oid, dims, _, x, y, yaw) in enumerate(cars):
+    for k, (oid, dims, _, x, y, yaw, z0) in enumerate(cars):
         if n_all[k] == 0:
             continue
         tb = _box_of(sl_all, k)
@@ -272,7 +279,7 @@ def render_frame(world: World, renderer, i: int, work: Path) -> None:
         # truncation: projected 3D box corners vs the image
         L, Wd, Hh = dims
         c, s = np.cos(yaw), np.sin(yaw)
-        corners = np.array([[x + c * a - s * b, y + s * a + c * b, z] for a in (-L / 2, L / 2)
+        corners = np.array([[x + c * a - s * b, y + s * a + c * b, z0 + z] for a in (-L / 2, L / 2)
                             for b in (-Wd / 2, Wd / 2) for z in (0.0, Hh)])
         Xc = corners @ world.flight.R[i].T + world.flight.t[i]
         if (Xc[:, 2] > 0.1).all():
@@ -320,7 +327,8 @@ def _init_worker(cfg: Config, work: str, world: World | None = None) -> None:
     _W["world"] = world
     _W["work"] = Path(work)
     _W["renderer"] = render.Renderer(world.K, cfg.width, cfg.height, tex, cfg.scene_extent_m, cfg.texture_res_m,
-                                     world.trees, world.buildings, 4 * cfg.scene_extent_m, world.detail)
+                                     world.trees, world.buildings, 4 * cfg.scene_extent_m, world.detail,
+                                     world.terrain)
 
 
 def _render_one(i: int) -> None:
@@ -437,8 +445,11 @@ def _write_truth(world: World, rows: list[dict], out: Path) -> None:
         "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "fps": cfg.fps,
         "latitude0": cfg.latitude0, "longitude0": cfg.longitude0, "depth_stride": cfg.truth_depth_stride,
         "ground_plane": [0.0, 0.0, 1.0, 0.0],
-        "frame_of_reference": "ground: metres, x east, y north, z up; z = 0 is the ground plane",
+        "frame_of_reference": "ground: metres, x east, y north, z up; z = 0 is the ground plane"
+                              + ("" if world.terrain.flat else " (the datum of the relief in ground.json)"),
     }, indent=2))
+    if not world.terrain.flat:
+        atomic_write_text(out / "ground.json", json.dumps(world.terrain.to_json()))
     fl = world.flight
     q = np.array([rotmat_to_qvec(R) for R in fl.R])
     schema.write_parquet({

@@ -68,14 +68,33 @@ def remap_points(src: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -
     return out.reshape(rows * cols, -1)[:n] if src.ndim == 3 else out.reshape(-1)[:n]
 
 
+def terrain_mesh(terrain, extent: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ground's triangles: the terrain's nodes, and a skirt out to ``extent`` at the edge heights (the field
+    holds its edge value outside)."""
+    ny, nx = terrain.z.shape
+    xs = np.r_[-extent, terrain.x0 + terrain.cell * np.arange(nx), extent]
+    ys = np.r_[-extent, terrain.y0 + terrain.cell * np.arange(ny), extent]
+    xx, yy = np.meshgrid(xs, ys)
+    V = np.column_stack([xx.ravel(), yy.ravel(), terrain.height(np.column_stack([xx.ravel(), yy.ravel()]))])
+    w = len(xs)
+    a = (np.arange(len(ys) - 1)[:, None] * w + np.arange(w - 1)[None, :]).ravel()
+    F = np.vstack([np.column_stack([a, a + 1, a + w + 1]), np.column_stack([a, a + w + 1, a + w])])
+    return V, F
+
+
 class Renderer:
     def __init__(self, K: np.ndarray, width: int, height: int, texture: np.ndarray, tex_extent: float, tex_res: float,
-                 trees: Mesh, buildings: Mesh, ground_extent: float, detail: np.ndarray):
+                 trees: Mesh, buildings: Mesh, ground_extent: float, detail: np.ndarray, terrain=None):
+        """``terrain``: the ground's relief (an ``aatrack_core.ground.Ground``); None or flat: the plane z = 0."""
         self.K, self.w, self.h = K, width, height
         self.rays_c = pixel_rays(K, width, height).reshape(-1, 3)
         self.static = RayScene()
         E = ground_extent
-        self.g_ground = self.static.add(np.array([[-E, -E, 0], [E, -E, 0], [E, E, 0], [-E, E, 0]]), np.array([[0, 1, 2], [0, 2, 3]]))
+        if terrain is None or terrain.flat:
+            self.g_ground = self.static.add(np.array([[-E, -E, 0], [E, -E, 0], [E, E, 0], [-E, E, 0]]),
+                                            np.array([[0, 1, 2], [0, 2, 3]]))
+        else:
+            self.g_ground = self.static.add(*terrain_mesh(terrain, E))
         self.g_trees = self.static.add(trees.vertices, trees.triangles)
         self.g_build = self.static.add(buildings.vertices, buildings.triangles)
         self.trees, self.buildings = trees, buildings
@@ -123,19 +142,21 @@ class Renderer:
         return remap_points(self.detail, (a / scale) % n, (b / scale) % n, cv2.BORDER_WRAP)
 
     def vehicles_scene(self, cars: list[tuple[int, tuple, np.ndarray, float, float, float]]):
-        """cars: (oid, dims, colour, x, y, yaw). Returns the scene, the material per triangle and the vertices
-        (world, per car 16), or None."""
+        """cars: (oid, dims, colour, x, y, yaw[, ground height under it]). Returns the scene, the material per
+        triangle and the vertices (world, per car 16), or None."""
         if not cars:
             return None
         vs, fs, mats = [], [], []
-        for i, (_, dims, _, x, y, yaw) in enumerate(cars):
+        for i, car in enumerate(cars):
+            _, dims, _, x, y, yaw = car[:6]
+            z0 = car[6] if len(car) > 6 else 0.0
             key = tuple(np.round(dims, 3))
             if key not in self._car_cache:
                 self._car_cache[key] = car_mesh(dims)
             v, f, m = self._car_cache[key]
             c, s = np.cos(yaw), np.sin(yaw)
             Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)
-            vs.append(v @ Rz.T + np.array([x, y, 0], np.float32))
+            vs.append(v @ Rz.T + np.array([x, y, z0], np.float32))
             fs.append(f + 16 * i)
             mats.append(m)
         sc = RayScene()

@@ -286,3 +286,32 @@ def scene_trimesh(lay: Layout2D, trees: Mesh, buildings: Mesh, extent: float) ->
         t.visual.face_colors = np.c_[(m.colour * 255).astype(np.uint8), np.full(len(m.colour), 255, np.uint8)]
         out.append(t)
     return trimesh.util.concatenate(out)
+
+
+def terrain(rng: np.random.Generator, relief_m: float, wavelength_m: float, extent: float, cell_m: float = 5.0):
+    """The ground's relief as a height field (``aatrack_core.ground.Ground``) over ±extent: three plane waves of
+    random directions and phases, 0.7-1.4 times the wavelength, scaled so the field's largest height is relief_m.
+    Flat (the plane z = 0) when relief_m is 0."""
+    from aatrack_core.ground import FLAT, Ground
+
+    if relief_m <= 0:
+        return FLAT
+    g = np.arange(-extent, extent + cell_m / 2, cell_m)
+    xx, yy = np.meshgrid(g, g)
+    z = np.zeros_like(xx)
+    for lam, w in ((wavelength_m, 1.0), (0.7 * wavelength_m, 0.5), (1.4 * wavelength_m, 0.7)):
+        a, ph = rng.uniform(0, 2 * np.pi, 2)
+        z += w * np.sin(2 * np.pi * (np.cos(a) * xx + np.sin(a) * yy) / lam + ph)
+    return Ground(float(g[0]), float(g[0]), cell_m, relief_m * z / np.abs(z).max())
+
+
+def on_terrain(mesh: Mesh, ground) -> Mesh:
+    """The mesh with every vertex raised by the ground's height under it (relief is gentle: a crown or a wall
+    leans by the slope across its width)."""
+    if ground.flat or not len(mesh.vertices):
+        return mesh
+    from dataclasses import replace
+
+    V = mesh.vertices.astype(np.float64)
+    V[:, 2] += ground.height(V[:, :2])
+    return replace(mesh, vertices=V.astype(mesh.vertices.dtype))

@@ -31,17 +31,18 @@ def test_depth_for_every_registered_frame_and_exact_ground(tiny_build):
     s = g["stride"]
     cells = g["structure"][(uv[:, 1] // s).astype(int), (uv[:, 0] // s).astype(int)]
     assert (~cells).sum() > 100
-    # ground pixels: exactly the plane's depth (eqs. 4-6, float32), not the grid's
-    np.testing.assert_allclose(z[~cells], ground_depth(g["K"], g["R"], g["t"], uv[~cells]), rtol=1e-6)
-    # and the plane's depth agrees with the ground-frame pose: the ray hits z = 0
+    # ground pixels: exactly the ground's depth (the local ground on the plane, float32), not the grid's
+    assert dm.ground.z.shape != (1, 1)  # the build's height field is what the reader uses
+    np.testing.assert_allclose(z[~cells], ground_depth(g["K"], g["R"], g["t"], uv[~cells], dm.ground), rtol=1e-6)
+    # and the ground's depth agrees with the ground-frame pose: the ray hits the ground
     R, t, K = g["R"], g["t"], g["K"]
     C = -R.T @ t
     ray = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))])
     X = C + (z[:, None] * ray) @ R
-    np.testing.assert_allclose(X[~cells, 2], 0.0, atol=1e-4)
+    np.testing.assert_allclose(dm.ground.above(X[~cells]), 0.0, atol=1e-3)
     # structure is nearer than the ground behind it
     if cells.any():
-        assert np.all(z[cells] < ground_depth(K, R, t, uv[cells]) + 1e-3)
+        assert np.all(z[cells] < ground_depth(K, R, t, uv[cells], dm.ground) + 1e-3)
     # outside the image: unknown
     assert np.isnan(dm.at(f, np.array([[-5.0, 10.0], [W * s + 3.0, 10.0]]))).all()
 

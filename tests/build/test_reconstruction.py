@@ -78,10 +78,12 @@ def tiny_copy(tiny_build, tmp_path):
 
 
 def test_a_bad_plane_stops_the_stage_with_its_numbers(tiny_copy):
-    p = tiny_copy({"cloud": {"min_inlier_ratio": 0.999}})
-    with pytest.raises(StageError, match=r"ground plane fits badly: \d+\.\d % of \d+ points are inliers"):
-        p.run(until="cloud")
-    assert not p.layout.stamp("cloud").exists()
+    for local, said in ((True, r"the ground fits badly: \d+\.\d % of \d+ points lie on it"),
+                        (False, r"ground plane fits badly: \d+\.\d % of \d+ points are inliers")):
+        p = tiny_copy({"cloud": {"min_inlier_ratio": 0.999, "local_ground": local}})
+        with pytest.raises(StageError, match=said):
+            p.run(until="cloud")
+        assert not p.layout.stamp("cloud").exists()
 
 
 def test_too_few_registered_frames_is_explicit(tiny_copy):

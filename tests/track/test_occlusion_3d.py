@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from aatrack_core.geometry import pixel_to_plane, project
+from aatrack_core.ground import FLAT
 from aatrack_track.appearance import DCF, DCFParams, DeepDCF
 from aatrack_track.filters import PF3D, PF3DParams
 
@@ -31,12 +32,13 @@ class _Depth:
 
 
 class _Scene:
-    """What PF3D reads of a built sequence: frames, cameras, the ground plane and the depth maps."""
+    """What PF3D reads of a built sequence: frames, cameras, the ground (flat) and the depth maps."""
 
     def __init__(self, path_uv):
         rng = np.random.default_rng(3)
         ground = rng.integers(90, 150, (H // 8 + 1, W // 8 + 1, 3)).astype(np.uint8)
-        self.ground = np.ascontiguousarray(np.repeat(np.repeat(ground, 8, 0), 8, 1)[:H, :W])
+        self.backdrop = np.ascontiguousarray(np.repeat(np.repeat(ground, 8, 0), 8, 1)[:H, :W])
+        self.ground = FLAT
         leaves = rng.integers(0, 90, (H // 6 + 1, W // 6 + 1)).astype(np.uint8)
         self.leaves = np.repeat(np.repeat(leaves, 6, 0), 6, 1)[:H, :W]
         self.path = np.asarray(path_uv, float)
@@ -48,7 +50,7 @@ class _Scene:
         self.depth = _Depth()
 
     def image(self, f):
-        im = self.ground.copy()
+        im = self.backdrop.copy()
         c = tuple(int(round(v)) for v in self.path[f])
         cv2.circle(im, c, R_TARGET, (30, 200, 240), -1)
         cv2.circle(im, c, R_TARGET // 2, (40, 40, 40), -1)

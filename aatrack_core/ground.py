@@ -1,0 +1,192 @@
+"""The local ground: a smooth height field over the ground frame, so terrain that is not one plane is described.
+
+The ground frame's z = 0 is the plane the cloud stage fits; on it lies a height field ``z = h(x, y)``, bilinear on a
+regular grid of nodes (metres). A flat ground is the field that is zero everywhere, and every function here then
+gives exactly what the plane alone gave (``pixel_to_plane``), bit for bit. Readers take it from
+``ground_plane.json``'s ``ground_surface`` (absent in builds made before it: flat).
+
+The cloud stage fits it (``fit``) to the filtered cloud: the ground is the lower envelope of the points, found by
+least squares with a smoothness prior, rejecting points farther than a band from the current surface and
+narrowing the band from a wide start (trees and buildings stand above the band; the band's start lets the
+surface follow relief that the plane leaves outside its inlier distance).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import pixel_to_plane
+
+
+@dataclass(frozen=True)
+class Ground:
+    """Heights ``z`` (ny, nx) of the nodes at x0 + i·cell, y0 + j·cell (row j, column i), bilinear between them and
+    held at the edge value outside."""
+
+    x0: float = 0.0
+    y0: float = 0.0
+    cell: float = 1.0
+    z: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self):
+        if self.z is None:
+            object.__setattr__(self, "z", np.zeros((1, 1)))
+
+    @property
+    def flat(self) -> bool:
+        return not np.any(self.z)
+
+    def height(self, xy: np.ndarray) -> np.ndarray:
+        """Ground height (metres, ground frame) under points xy (N, 2)."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        if self.flat:
+            return np.zeros(len(xy))
+        ny, nx = self.z.shape
+        gx = np.clip((xy[:, 0] - self.x0) / self.cell, 0, nx - 1)
+        gy = np.clip((xy[:, 1] - self.y0) / self.cell, 0, ny - 1)
+        i = np.minimum(np.floor(gx).astype(int), max(nx - 2, 0))
+        j = np.minimum(np.floor(gy).astype(int), max(ny - 2, 0))
+        a, b = gx - i, gy - j
+        i1, j1 = np.minimum(i + 1, nx - 1), np.minimum(j + 1, ny - 1)
+        z = self.z
+        return ((1 - a) * (1 - b) * z[j, i] + a * (1 - b) * z[j, i1] + (1 - a) * b * z[j1, i] + a * b * z[j1, i1])
+
+    def above(self, X: np.ndarray) -> np.ndarray:
+        """Height of points X (N, 3) above the ground under them."""
+        X = np.atleast_2d(X)
+        return X[:, 2] - self.height(X[:, :2])
+
+    def lift(self, xy: np.ndarray, offset: float | np.ndarray = 0.0) -> np.ndarray:
+        """3D points (N, 3) ``offset`` metres above the ground at xy."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        return np.column_stack([xy, self.height(xy) + offset])
+
+    def intersect(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, uv: np.ndarray, offset: float = 0.0,
+                  tol_m: float = 1e-4, iterations: int = 30) -> tuple[np.ndarray, np.ndarray]:
+        """Where pixel rays meet the surface ``offset`` metres above the ground: world points (N, 3) and z-depth
+        (N,), NaN where a ray misses. Fixed-point iteration from the plane z = offset: a ray's point is moved to the
+        height of the ground under it; the step shrinks by the slope times the ray's horizontal-to-vertical ratio,
+        so it converges wherever the ray is steeper than the ground (tol_m: the last step's size)."""
+        uv = np.atleast_2d(np.asarray(uv, float))
+        X, s = pixel_to_plane(K, R, t, uv, (0.0, 0.0, 1.0, offset))
+        if self.flat:
+            return X, s
+        C = -R.T @ t
+        rw = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))]) @ R
+        ok = np.isfinite(s)
+        for _ in range(iterations):
+            if not ok.any():
+                break
+            zt = self.height(X[ok, :2]) + offset
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s_new = (zt - C[2]) / rw[ok, 2]
+            s_new = np.where(s_new > 0, s_new, np.nan)
+            step = np.abs(s_new - s[ok]) * np.linalg.norm(rw[ok], axis=1)
+            s[ok] = s_new
+            X[ok] = C + s_new[:, None] * rw[ok]
+            if not np.nanmax(step, initial=0.0) > tol_m:
+                break
+            ok &= np.isfinite(s)
+        return X, s
+
+    def to_json(self) -> dict:
+        return {"x0": float(self.x0), "y0": float(self.y0), "cell_m": float(self.cell),
+                "heights_m": np.round(self.z, 4).tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict | None) -> "Ground":
+        if not d:
+            return cls()
+        return cls(float(d["x0"]), float(d["y0"]), float(d["cell_m"]), np.asarray(d["heights_m"], float))
+
+    @classmethod
+    def load(cls, ground_plane_json: Path) -> "Ground":
+        """The ground of a build (``ground_plane.json``); flat where the file has no surface."""
+        return cls.from_json(json.loads(Path(ground_plane_json).read_text()).get("ground_surface"))
+
+
+FLAT = Ground()
+
+
+MAX_NODES = 10_000
+"""A field over a wider area gets longer cells, so that it has at most this many nodes: 10 m cells cover 1 km × 1 km
+with them, and the fit's twelve sparse solves took 3.9 s there (50,000 points over 6 km × 6 km, 60 m cells; 22.7 s
+with 40,000 nodes)."""
+
+
+def fit(xyz: np.ndarray, cell: float, band_m: float, start_band_m: float, smooth: float,
+        rounds: int = 12) -> tuple[Ground, np.ndarray]:
+    """A height field through the ground points among xyz (N, 3, ground frame, metres). Returns it and the points
+    within the final band of it (its support).
+
+    Each round solves the least-squares fit of the nodes to the points within the band of the last surface
+    (starting from z = 0, the plane), with ``smooth`` times the points' mean count per node weighting the second
+    differences of neighbouring nodes (a thin plate: slopes cost nothing, bends do, so the surface bridges the
+    areas without ground points). The band narrows geometrically from ``start_band_m`` to ``band_m`` over the first
+    half of the rounds. The cells are ``cell`` long, or longer where the area would need over ``MAX_NODES``."""
+    from scipy import sparse
+    from scipy.sparse.linalg import spsolve
+
+    xyz = np.asarray(xyz, float)
+    lo = np.percentile(xyz[:, :2], 0.5, axis=0)
+    hi = np.percentile(xyz[:, :2], 99.5, axis=0)
+    cell = max(cell, float(np.sqrt(np.prod(hi - lo + 2 * cell) / MAX_NODES)))
+    lo, hi = lo - cell, hi + cell
+    nx, ny = (np.ceil((hi - lo) / cell).astype(int) + 1).tolist()
+    keep = np.all((xyz[:, :2] >= lo) & (xyz[:, :2] <= lo + cell * (np.array([nx, ny]) - 1)), axis=1)
+    P = xyz[keep]
+    gx, gy = (P[:, 0] - lo[0]) / cell, (P[:, 1] - lo[1]) / cell
+    i, j = np.minimum(gx.astype(int), nx - 2), np.minimum(gy.astype(int), ny - 2)
+    a, b = gx - i, gy - j
+    n = len(P)
+    rows = np.repeat(np.arange(n), 4)
+    cols = np.column_stack([j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1]).ravel()
+    vals = np.column_stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b]).ravel()
+    A = sparse.csr_matrix((vals, (rows, cols)), shape=(n, nx * ny))
+    D = _second_differences(nx, ny)
+    lam = smooth * max(n / (nx * ny), 1.0)
+    DtD = lam * (D.T @ D)
+    z = np.zeros(nx * ny)
+    for r in range(rounds):
+        band = max(band_m, start_band_m * (band_m / start_band_m) ** (r / max(rounds // 2, 1)))
+        w = (np.abs(P[:, 2] - A @ z) <= band).astype(float)
+        if w.sum() < 3:
+            break
+        Aw = A.multiply(w[:, None]).tocsr()
+        z = spsolve((A.T @ Aw + DtD + 1e-9 * sparse.eye(nx * ny)).tocsc(), Aw.T @ P[:, 2])
+    g = Ground(float(lo[0]), float(lo[1]), float(cell), z.reshape(ny, nx))
+    support = np.zeros(len(xyz), bool)
+    support[np.flatnonzero(keep)] = np.abs(P[:, 2] - A @ z) <= band_m
+    return g, support
+
+
+def _second_differences(nx: int, ny: int):
+    """Sparse operator of the second differences along x and along y of a (ny, nx) node grid, and the mixed one."""
+    from scipy import sparse
+
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    r, c, v = [], [], []
+    k = 0
+
+    def add(nodes, weights):
+        nonlocal k
+        for m_, wt in zip(nodes, weights):
+            r.append(np.full(m_.size, 0) + k + np.arange(m_.size))
+            c.append(m_.ravel())
+            v.append(np.full(m_.size, wt, float))
+        k += nodes[0].size
+
+    if nx >= 3:
+        add([idx[:, :-2], idx[:, 1:-1], idx[:, 2:]], [1.0, -2.0, 1.0])
+    if ny >= 3:
+        add([idx[:-2, :], idx[1:-1, :], idx[2:, :]], [1.0, -2.0, 1.0])
+    if nx >= 2 and ny >= 2:
+        s = np.sqrt(2.0)
+        add([idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]], [s, -s, -s, s])
+    if not r:
+        return sparse.csr_matrix((0, nx * ny))
+    return sparse.csr_matrix((np.concatenate(v), (np.concatenate(r), np.concatenate(c))), shape=(k, nx * ny))

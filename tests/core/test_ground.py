@@ -1,0 +1,84 @@
+"""The local ground: a height field on the plane, its ray intersection, and its robust fit."""
+
+import numpy as np
+
+from aatrack_core.depth import ground_depth
+from aatrack_core.geometry import intrinsics_matrix, look_at, pixel_to_plane, project
+from aatrack_core.ground import FLAT, Ground, fit
+
+
+def _relief(xy, amplitude=2.0, wavelength=200.0):
+    x, y = xy[:, 0], xy[:, 1]
+    k = 2 * np.pi / wavelength
+    return amplitude * (np.sin(k * x + 0.3) * np.cos(k * y / 1.3 + 1.0) + 0.5 * np.sin(k * (x + y) / 0.7)) / 1.5
+
+
+def _camera(C, target):
+    R = look_at(np.asarray(C, float), np.asarray(target, float), 0.03)
+    return intrinsics_matrix(700, 700, 480, 270), R, -R @ np.asarray(C, float)
+
+
+def _field(amplitude=2.0):
+    g = np.arange(-200, 201, 5.0)
+    xx, yy = np.meshgrid(g, g)
+    z = _relief(np.column_stack([xx.ravel(), yy.ravel()]), amplitude).reshape(xx.shape)
+    return Ground(-200.0, -200.0, 5.0, z)
+
+
+def test_flat_ground_is_the_plane_bit_for_bit():
+    K, R, t = _camera([10.0, -40.0, 30.0], [0.0, 0.0, 0.0])
+    uv = np.random.default_rng(0).uniform([0, 0], [960, 540], (200, 2))
+    for h in (0.0, 0.75):
+        X, s = FLAT.intersect(K, R, t, uv, h)
+        X0, s0 = pixel_to_plane(K, R, t, uv, (0.0, 0.0, 1.0, h))
+        assert np.array_equal(X, X0) and np.array_equal(s, s0)
+    assert Ground.from_json(None).flat and Ground.from_json(FLAT.to_json()).flat
+
+
+def test_intersection_inverts_projection_on_relief():
+    g = _field()
+    rng = np.random.default_rng(1)
+    for C, target in (([0.0, -60.0, 25.0], [0.0, 0.0, 0.0]), ([30.0, 10.0, 50.0], [30.0, 12.0, 0.0])):
+        K, R, t = _camera(C, target)
+        xy = np.asarray(target[:2]) + rng.uniform(-15, 15, (100, 2))
+        for h in (0.0, 0.75):
+            X = g.lift(xy, h)
+            uv, z = project(K, R, t, X)
+            Xb, zb = g.intersect(K, R, t, uv, h)
+            assert np.abs(Xb - X).max() < 1e-3 and np.abs(zb - z).max() < 1e-3
+            if h == 0.0:
+                assert np.abs(ground_depth(K, R, t, uv, g) - z).max() < 1e-3
+    # the plane alone misses the relief by metres: the case the height field is for
+    K, R, t = _camera([0.0, -60.0, 25.0], [0.0, 0.0, 0.0])
+    uv, z = project(K, R, t, g.lift(rng.uniform(-15, 15, (100, 2))))
+    assert np.abs(ground_depth(K, R, t, uv) - z).max() > 0.5
+
+
+def test_json_round_trip():
+    g = _field()
+    back = Ground.from_json(g.to_json())
+    xy = np.random.default_rng(2).uniform(-250, 250, (500, 2))
+    assert np.abs(back.height(xy) - g.height(xy)).max() < 1e-4
+
+
+def test_fit_follows_relief_and_ignores_what_stands_on_it():
+    """Clumped ground points with noise and a third as many points metres up (canopies, roofs): the field follows
+    2 m of relief and keeps a flat ground flat (``cloud.Config.surface_smooth`` quotes these figures)."""
+    rng = np.random.default_rng(1)
+    n = 3000
+    for amplitude, noise in ((2.0, 0.05), (2.0, 0.3), (0.0, 0.05), (0.0, 0.3)):
+        centres = rng.uniform(-150, 150, (60, 2))
+        xy = centres[rng.integers(60, size=n)] + rng.normal(0, 12, (n, 2))
+        z = _relief(xy, amplitude) + rng.normal(0, noise, n)
+        txy = rng.uniform(-150, 150, (n // 2, 2))
+        tz = _relief(txy, amplitude) + rng.uniform(1.5, 12, n // 2)
+        P = np.vstack([np.column_stack([xy, z]), np.column_stack([txy, tz])])
+        g, support = fit(P, 10.0, max(0.15, 2.5 * noise), 3.0, 0.1)
+        q = xy[rng.integers(n, size=2000)]
+        err = g.height(q) - _relief(q, amplitude)
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        assert rms < (0.06 if noise < 0.1 else 0.15), (amplitude, noise, rms)
+        assert support[:n].mean() > 0.95 and support[n:].mean() < 0.02, (amplitude, noise)
+        # the plane alone: the relief itself
+        if amplitude:
+            assert np.sqrt(np.mean(_relief(q, amplitude) ** 2)) > 5 * rms
