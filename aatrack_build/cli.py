@@ -131,6 +131,7 @@ def sweep(
     width: Annotated[int, typer.Option(help="Frame width in pixels.")] = 640,
     height: Annotated[int, typer.Option(help="Frame height in pixels.")] = 360,
     jobs: Annotated[int, typer.Option(help="Variants built at once, each in its own process.")] = 2,
+    relief: Annotated[float, typer.Option(help="The ground rises and falls by this many metres (0: flat).")] = 0.0,
     ray: RayOpt = None,
     root: RootOpt = None,
 ):
@@ -141,7 +142,7 @@ def sweep(
     from .pipeline import DEFAULT_BUILD_ROOT
 
     r = _root(root) or DEFAULT_BUILD_ROOT
-    for p in sw.run(n, first_seed, frames, width, height, jobs, r, ray=ray):
+    for p in sw.run(n, first_seed, frames, width, height, jobs, r, ray=ray, relief_m=relief):
         out.print(f"wrote {p}")
 
 

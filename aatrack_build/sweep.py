@@ -54,9 +54,11 @@ def half(seed: int) -> str:
     return "tune" if seed % 2 == 0 else "held-out"
 
 
-def write_manifests(folder: Path, seed_list: list[int], frames: int, width: int, height: int) -> list[Path]:
+def write_manifests(folder: Path, seed_list: list[int], frames: int, width: int, height: int,
+                    relief_m: float = 0.0) -> list[Path]:
     """One manifest per variant. The nominal field of view is what the variant's lens is sold as; the rendered
-    camera differs from it (``focal_error``), and nothing else of the draw reaches the builder."""
+    camera differs from it (``focal_error``), and nothing else of the draw reaches the builder. ``relief_m``: the
+    variants' ground rises and falls by this much (``synth.Config.relief_m``; 0, flat, writes no key)."""
     from .synth import draw
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -67,7 +69,8 @@ def write_manifests(folder: Path, seed_list: list[int], frames: int, width: int,
                 f'description = "Random variant {s}: {d["scene"]}, {d["flight"]} flight at {d["altitude_min_m"]:.0f}-'
                 f'{d["altitude_max_m"]:.0f} m (sweep, {half(s)} half)"\n\n'
                 f'[source]\nkind = "synth"\n\n'
-                f'[synth]\nvariant = "random"\nseed = {s}\nframes = {frames}\nwidth = {width}\nheight = {height}\n\n'
+                f'[synth]\nvariant = "random"\nseed = {s}\nframes = {frames}\nwidth = {width}\nheight = {height}\n'
+                + (f'relief_m = {relief_m:g}\n' if relief_m else '') + '\n'
                 f'[stages.sfm]\nhfov_deg = {d["hfov_deg"]:.2f}   # the nominal field of view, as a user knows it\n\n'
                 f'[stages.check]\nenforce_truth = false   # the sweep reports every figure; it does not stop at one\n')
         p = folder / f"sweep_{s}.toml"
@@ -240,7 +243,7 @@ def _plot(rep: dict, path: Path) -> None:
 
 
 def run(n: int, first_seed: int, frames: int, width: int, height: int, jobs: int, root: Path,
-        ray: str | None = None) -> list[Path]:
+        ray: str | None = None, relief_m: float = 0.0) -> list[Path]:
     """Build, check and report ``n`` random variants under ``root`` (every variant in ``root/sweep_<seed>``; with
     ``ray``, every stage a task on that Ray cluster)."""
     from .cli import build_many
@@ -248,7 +251,7 @@ def run(n: int, first_seed: int, frames: int, width: int, height: int, jobs: int
     if n < 1:
         raise ConfigError("sweep: the number of variants must be at least 1")
     seed_list = seeds(n, first_seed)
-    paths = write_manifests(root / "sweep" / "manifests", seed_list, frames, width, height)
+    paths = write_manifests(root / "sweep" / "manifests", seed_list, frames, width, height, relief_m)
     ms = [mf.load(str(p)) for p in paths]
     build_many(ms, None, None, jobs, root, keep_going=True, log_dir=None if ray is not None else root / "sweep" / "logs",
                ray=ray)

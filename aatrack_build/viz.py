@@ -14,6 +14,7 @@ from aatrack_core import manifest as mf
 from aatrack_core import schema
 from aatrack_core.errors import AatrackError
 from aatrack_core.geometry import intrinsics_matrix, look_at, project
+from aatrack_core.ground import Ground
 from aatrack_core.layout import Layout
 
 from . import pictures
@@ -26,9 +27,10 @@ def _track_colour(tid: int) -> tuple[int, int, int]:
 
 
 def _scene(layout: Layout) -> dict:
-    pts = schema.read_parquet(layout.points, "points", columns=["xyz", "rgb", "status"]).to_pydict()
+    pts = schema.read_parquet(layout.points, "points", columns=["xyz", "height_m", "rgb", "status"]).to_pydict()
     st = np.array(pts["status"])
     xyz = np.array(pts["xyz"])[st == "kept"]
+    height = np.array(pts["height_m"], float)[st == "kept"]
     rgb = np.array(pts["rgb"], dtype=np.uint8)[st == "kept"]
     poses = schema.read_parquet(layout.poses, "poses").to_pydict()
     reg = np.array(poses["registered"])
@@ -37,7 +39,8 @@ def _scene(layout: Layout) -> dict:
     paths: dict[int, list] = {}
     for t, f, g, o in sorted(zip(tr["track_id"], tr["frame"], tr["ground_xy"], tr["occluded"]), key=lambda r: (r[0], r[1])):
         paths.setdefault(t, []).append((g[0], g[1], bool(o)))
-    return {"xyz": xyz, "rgb": rgb, "cams": cams, "paths": {t: np.array(p) for t, p in paths.items()}}
+    return {"xyz": xyz, "height": height, "rgb": rgb, "cams": cams, "paths": {t: np.array(p) for t, p in paths.items()},
+            "ground": Ground.load(layout.ground_plane)}
 
 
 def scene_ply(layout: Layout, out: Path, scene: dict | None = None) -> Path:
@@ -127,7 +130,8 @@ def scene_png(layout: Layout, out: Path, size: tuple[int, int] = (1600, 1000), s
 
 
 def ground_plot(layout: Layout, out: Path, width_px: int = 1400, scene: dict | None = None) -> Path:
-    """Top view of the ground plane: structure points, camera path and every track (occluded stretches in orange)."""
+    """Top view of the ground: its relief (the local height field, shaded from blue, low, to brown, high, where it is
+    not flat), structure points, camera path and every track (occluded stretches in orange)."""
     s = scene or _scene(layout)
     xyz, cams = s["xyz"], s["cams"]
     allxy = np.vstack([xyz[:, :2], cams[:, :2]] + [p[:, :2] for p in s["paths"].values()])
@@ -135,12 +139,22 @@ def ground_plot(layout: Layout, out: Path, width_px: int = 1400, scene: dict | N
     px = width_px / max(hi - lo)
     W, H = (np.ceil((hi - lo) * px)).astype(int) + 1
     img = np.full((H, W, 3), 250, np.uint8)
+    g = s["ground"]
+    relief = ""
+    if not g.flat:
+        xx, yy = np.meshgrid(lo[0] + (np.arange(W) + 0.5) / px, hi[1] - (np.arange(H) + 0.5) / px)
+        z = g.height(np.column_stack([xx.ravel(), yy.ravel()])).reshape(H, W)
+        z0, z1 = np.percentile(g.z, 1), np.percentile(g.z, 99)
+        a = np.clip((z - z0) / max(z1 - z0, 1e-6), 0, 1)[..., None]
+        low, high = np.array([235, 215, 190]), np.array([175, 205, 235])  # BGR: light blue -> light brown
+        img = ((1 - a) * low + a * high).astype(np.uint8)
+        relief = f", ground {z0:+.1f} (blue) to {z1:+.1f} m (brown)"
 
     def pix(xy):
         xy = np.atleast_2d(xy)
         return np.column_stack([(xy[:, 0] - lo[0]) * px, (hi[1] - xy[:, 1]) * px]).astype(np.int32)
 
-    tall = xyz[xyz[:, 2] > 1.0]
+    tall = xyz[s["height"] > 1.0]
     q = pix(tall[:, :2])
     ok = (q[:, 0] >= 0) & (q[:, 0] < W) & (q[:, 1] >= 0) & (q[:, 1] < H)
     img[q[ok, 1], q[ok, 0]] = (170, 170, 170)
@@ -155,7 +169,7 @@ def ground_plot(layout: Layout, out: Path, width_px: int = 1400, scene: dict | N
     bar = int(10 * px)
     cv2.line(img, (15, H - 15), (15 + bar, H - 15), (0, 0, 0), 2)
     cv2.putText(img, "10 m", (15, H - 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, f"{layout.seq}: tracks on the ground plane (orange: occluded), camera path red, structure grey",
+    cv2.putText(img, f"{layout.seq}: tracks on the ground (orange: occluded), camera path red, structure grey{relief}",
                 (12, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (30, 30, 30), 2, cv2.LINE_AA)
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), img)

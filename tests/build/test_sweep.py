@@ -65,3 +65,14 @@ def _track_the_sweep(root, name):
 
 def test_sweep_seeds_skip_the_default_sequences():
     assert not set(sweep.seeds(5, 998)) & sweep.RESERVED_SEEDS and len(sweep.seeds(5, 998)) == 5
+
+
+def test_a_sweep_on_relief_says_so_in_its_manifests(tmp_path):
+    from aatrack_build.pipeline import Pipeline
+    from aatrack_core import manifest as mf
+
+    flat, = sweep.write_manifests(tmp_path / "flat", [5400], 200, 640, 360)
+    hilly, = sweep.write_manifests(tmp_path / "hilly", [5400], 200, 640, 360, relief_m=2.0)
+    assert "relief_m" not in flat.read_text()
+    assert Pipeline(mf.load(str(flat))).config("synth").relief_m == 0.0
+    assert Pipeline(mf.load(str(hilly))).config("synth").relief_m == 2.0
