@@ -102,6 +102,9 @@ def collect(root: Path, seed_list: list[int]) -> dict:
         if sfm.exists() and cam.exists():
             f_est = json.loads(sfm.read_text())["camera"]["params"][0]
             row["focal_est_error_pct"] = round(100 * (f_est / json.loads(cam.read_text())["fx"] - 1), 2)
+        gp = root / name / "ground_plane.json"
+        if gp.exists():
+            row["ground_relief_m"] = json.loads(gp.read_text()).get("ground_relief_m")
         if qp.exists():
             q = json.loads(qp.read_text())
             row["failed_checks"] = [f"{c['check']} = {_fmt(c['value'])} (limit {c['limit']})" for c in q["checks"]
@@ -155,6 +158,10 @@ def why_tracks(k: dict, misses: list[str]) -> dict[str, str]:
     return out
 
 
+def _relief(r) -> str:
+    return "—" if not r else f"{r[0]:+.2f} / {r[1]:+.2f}"
+
+
 def _fmt(v) -> str:
     if v is None:
         return "—"
@@ -168,11 +175,12 @@ def write_report(rep: dict, out: Path) -> list[Path]:
     lines = ["# Sweep of randomized variants", "",
              "Every truth check of `aatrack check` per variant (bar in the header, ≥ or ≤), the median and the worst; "
              "hfov is the nominal field of view the builder is given, err the rendered camera's focal error, focal est. "
-             "err the error of the SfM's focal length against the rendered one; "
+             "err the error of the SfM's focal length against the rendered one, relief the local ground's heights "
+             "above its plane (5th and 95th percentile); "
              "thresholds are chosen on the tune half (even seeds) and reported on the held-out half (odd seeds) too.", ""]
-    head = "| variant | half | scene | flight | alt m | pitch | hfov (err %) | focal est. err % | " + " | ".join(
+    head = "| variant | half | scene | flight | alt m | pitch | hfov (err %) | focal est. err % | relief m | " + " | ".join(
         f"{s} ({'≥' if rep['lower_bound'][s] else '≤'} {_fmt(rep['limits'].get(s))})" for s in shorts) + " |"
-    lines += [head, "|" + "---|" * (8 + len(shorts))]
+    lines += [head, "|" + "---|" * (9 + len(shorts))]
     for r in rep["variants"]:
         cells = []
         for s in shorts:
@@ -180,11 +188,12 @@ def write_report(rep: dict, out: Path) -> list[Path]:
             miss = s in r["misses"]
             cells.append(("**" + _fmt(v) + "**") if miss else _fmt(v))
         lines.append(f"| {r['name']} | {r['half']} | {r['scene']} | {r['flight']} | {r['altitude_m']} | {r['pitch_deg']} | "
-                     f"{r['hfov_deg']} ({r['focal_error_pct']:+}) | {_fmt(r.get('focal_est_error_pct'))} | " + (" | ".join(cells) if r["built"] else
+                     f"{r['hfov_deg']} ({r['focal_error_pct']:+}) | {_fmt(r.get('focal_est_error_pct'))} | "
+                     f"{_relief(r.get('ground_relief_m'))} | " + (" | ".join(cells) if r["built"] else
                                                                         f"build failed: {r.get('error', '')}") + " |")
     for part in ("all", "tune", "held-out"):
         for stat in ("median", "worst"):
-            lines.append(f"| {stat} ({part}) | | | | | | | | " + " | ".join(
+            lines.append(f"| {stat} ({part}) | | | | | | | | | " + " | ".join(
                 _fmt(rep["summary"].get(s, {}).get(part, {}).get(stat)) for s in shorts) + " |")
     lines += ["", "Bold: the figure misses its bar. —: not defined (occlusion F1 with nothing occluded in the truth: "
               "its false flags are in report.json).", ""]
