@@ -246,7 +246,13 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     good = np.isfinite(alt) & (alt > 1.0) & (hc > 0)
     s_alt = float(np.median(alt[good] / hc[good])) if good.sum() >= 3 else float("nan")
     alt_res = float(np.sqrt(np.mean((s_alt * hc[good] - alt[good]) ** 2))) if good.sum() >= 3 else float("nan")
-    veh = _vehicle_scale(layout, frames, poses, B, p0, s_alt if np.isfinite(s_alt) else 30.0 / h_med)
+    s_guess = s_alt if np.isfinite(s_alt) else 30.0 / h_med
+    ground_model = FLAT
+    if cfg.local_ground and live.sum() >= 10:  # the vehicles stand on the local ground (model units)
+        g0, _ = fit_ground(s_guess * (xyz[live] - p0) @ B.T, cfg.surface_cell_m, s_guess * threshold,
+                           cfg.surface_start_band_m, cfg.surface_smooth)
+        ground_model = Ground(g0.x0 / s_guess, g0.y0 / s_guess, g0.cell / s_guess, g0.z / s_guess)
+    veh = _vehicle_scale(layout, frames, poses, B, p0, s_guess, ground_model)
     lat, lon = np.array(frames["latitude"], float)[reg], np.array(frames["longitude"], float)[reg]
     has_gps = np.isfinite(lat) & np.isfinite(lon)
     uv1 = (C - p0) @ B[:2].T  # camera positions on the plane, model units
@@ -449,8 +455,10 @@ def _in_vehicle_boxes(obs: dict, n_points: int, frames: dict, layout: Layout, cf
     return vehicle_mask.share_inside(obs["row"], hit, n_points) > cfg.vehicle_share
 
 
-def _vehicle_scale(layout: Layout, frames: dict, poses: dict, B: np.ndarray, p0: np.ndarray, s_guess: float) -> dict:
-    """The scale the vehicle boxes give (``scale.fit_boxes`` in plane coordinates, model units), summarised."""
+def _vehicle_scale(layout: Layout, frames: dict, poses: dict, B: np.ndarray, p0: np.ndarray, s_guess: float,
+                   ground: Ground = FLAT) -> dict:
+    """The scale the vehicle boxes give (``scale.fit_boxes`` in plane coordinates, model units, the vehicles on
+    ``ground``), summarised."""
     from aatrack_core.geometry import intrinsics_matrix
 
     from . import scale
@@ -464,7 +472,8 @@ def _vehicle_scale(layout: Layout, frames: dict, poses: dict, B: np.ndarray, p0:
         Ri = qvec_to_rotmat(q)
         cams.append((intrinsics_matrix(fx, fy, cx, cy), Ri @ B.T, Ri @ p0 + np.asarray(tt)))
     det = schema.read_parquet(layout.detections, "detections", columns=["frame", "class_id", "x", "y", "w", "h"]).to_pydict()
-    return scale.summary(scale.fit_boxes(cams, det, frames["width"][0], frames["height"][0], 1.0 / s_guess))
+    return scale.summary(scale.fit_boxes(cams, det, frames["width"][0], frames["height"][0], 1.0 / s_guess,
+                                         ground=ground))
 
 
 def _write_ply(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:

@@ -1,12 +1,13 @@
 """Metric scale from the vehicles in view: the class dimensions against cuboids fitted to the detection boxes.
 
 Without a flight log nothing else in the input is metric, but a car is about 4.4 m long. For every vehicle box
-(car, van, truck, bus) clear of the image border, a cuboid of its class's dimensions standing on the ground plane
-(its outline: a body and a roof, see ``silhouette``) is fitted to the box in the model's own units: its centre on the ray through the box centre at half the vehicle's
-height, its heading the one (of ``yaw_steps`` over 180 degrees) whose projected box has the detection's aspect
-ratio, and its size the factor that makes the projected box's area the detection's. The factor is refined a few
-times (the centre height depends on it); each box gives one scale (metres per model unit), and the median of them
-is the sequence's, reported with its spread.
+(car, van, truck, bus) clear of the image border, a cuboid of its class's dimensions standing on the ground (the
+plane, or the local ground on it; its outline: a body and a roof, see ``silhouette``) is fitted to the box in the
+model's own units: its centre on the ray through the box centre at half the vehicle's height, its heading the one
+(of ``yaw_steps`` over 180 degrees) whose projected box has the detection's aspect ratio, and its size the factor
+that makes the projected box's area the detection's. The factor is refined a few times (the centre height depends
+on it); each box gives one scale (metres per model unit), and the median of them is the sequence's, reported with
+its spread.
 
 A box cut short by an occluder gives too large a scale, a vehicle larger than its class's typical one too small;
 the median over hundreds of boxes is robust to both as long as they are a minority.
@@ -18,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aatrack_core.geometry import cuboid_corners, pixel_to_plane, project
+from aatrack_core.geometry import cuboid_corners, project
+from aatrack_core.ground import FLAT, Ground
 from aatrack_core.vehicles import CLASS_DIMS, CATEGORIES
 
 VEHICLES = tuple(CATEGORIES.index(c) for c in ("Car", "Van", "Truck", "Bus"))
@@ -46,10 +48,11 @@ class Options:
     """Refinements of each box's size factor (the cuboid's centre height depends on it)."""
 
 
-def fit_boxes(cams: list, det: dict, W: int, H: int, k0: float, opt: Options = Options()) -> np.ndarray:
+def fit_boxes(cams: list, det: dict, W: int, H: int, k0: float, opt: Options = Options(),
+              ground: Ground = FLAT) -> np.ndarray:
     """Per usable detection box the scale (metres per model unit) of the cuboid fitted to it; ``cams[f]`` is
-    ``(K, R, t)`` in a frame whose z = 0 is the ground (model units), or None; ``k0`` a first guess of the model
-    units per metre."""
+    ``(K, R, t)`` in a frame whose z = 0 is the ground plane (model units), or None; ``k0`` a first guess of the
+    model units per metre; ``ground`` the local ground on that plane (model units), on which the vehicles stand."""
     f_all = np.asarray(det["frame"], int)
     cls = np.asarray(det["class_id"], int)
     x, y, w, h = (np.asarray(det[k], float) for k in ("x", "y", "w", "h"))
@@ -66,11 +69,13 @@ def fit_boxes(cams: list, det: dict, W: int, H: int, k0: float, opt: Options = O
         uv = np.column_stack([x[ix] + w[ix] / 2, y[ix] + h[ix] / 2])
         for _ in range(opt.rounds):
             for j in range(len(ix)):
-                X, _ = pixel_to_plane(K, R, t, uv[j:j + 1], (0.0, 0.0, 1.0, k[j] * dims[j, 2] / 2))
+                X, _ = ground.intersect(K, R, t, uv[j:j + 1], k[j] * dims[j, 2] / 2)
                 if not np.isfinite(X).all():
                     k[j] = np.nan
                     continue
                 P = np.concatenate([silhouette(X[0, :2], a, k[j] * dims[j], int(cls[ix[j]]), k[j]) for a in yaws])
+                if not ground.flat:
+                    P[:, 2] += ground.height(X[:, :2])[0]
                 p, z = project(K, R, t, P)
                 if (z <= 0).any():
                     k[j] = np.nan

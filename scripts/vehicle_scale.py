@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from aatrack_build import scale  # noqa: E402
 from aatrack_core import schema  # noqa: E402
 from aatrack_core.geometry import intrinsics_matrix, qvec_to_rotmat  # noqa: E402
+from aatrack_core.ground import Ground  # noqa: E402
 
 
 def error_pct(d: Path) -> tuple[float, dict]:
@@ -34,7 +35,9 @@ def error_pct(d: Path) -> tuple[float, dict]:
     for r, q, tt, fx, fy, cx, cy in zip(ps["registered"], ps["qvec"], ps["tvec"], ps["fx"], ps["fy"], ps["cx"], ps["cy"]):
         Ri = qvec_to_rotmat(q) @ R.T if r else None
         cams.append((intrinsics_matrix(fx, fy, cx, cy), Ri, np.asarray(tt) - Ri @ t / s) if r else None)
-    sm = scale.summary(scale.fit_boxes(cams, det, fr["width"][0], fr["height"][0], 1 / s))
+    g = Ground.from_json(gp.get("ground_surface"))  # the local ground, in model units like the cameras
+    g = Ground(g.x0 / s, g.y0 / s, g.cell / s, g.z / s)
+    sm = scale.summary(scale.fit_boxes(cams, det, fr["width"][0], fr["height"][0], 1 / s, ground=g))
     return 100 * (sm["scale"] / s_true - 1), {**sm, "altitude_error_pct": err}
 
 
