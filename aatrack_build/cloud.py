@@ -96,14 +96,18 @@ class Config:
     surface_cell_m: float = 10.0
     """Node spacing of the height field: the ground a vehicle drives on bends over tens of metres, and a node must
     see ground points around it (shorter cells follow hedges, kerbs and the noise of a few points)."""
-    surface_smooth: float = 0.1
-    """Weight of the field's bending (second differences of neighbouring nodes) against the points, per point of
-    a node's mean count: 0.1 followed 2 m of relief over 200 m to 2-4 cm RMS and kept a flat ground flat to
-    1 cm, with 3,000-20,000 points (clumped, noise 5-30 cm, a third as many tree points above); 0.3 lagged the
-    relief (10 cm), 0.03 followed the noise (synthetic points; ``tests/core/test_ground.py`` holds the case)."""
-    surface_start_band_m: float = 3.0
-    """The field's first rounds take points this far from the plane, narrowing to the plane's inlier distance:
-    relief beyond the plane's inlier distance is reached, and trees and roofs, metres up, are not."""
+    surface_bend: float = 0.01
+    """How much the ground's slope may change from one cell to the next (one sigma of the prior on the field's
+    second differences, ``aatrack_core.ground.fit``): a road's grade changes by a percent or so over ten metres.
+    Each point weighs by its expected height error (``point_noise``), so a noisy cloud (a hover's) keeps to the
+    plane. Chosen on the tune halves (even seeds) of the fourth sweep (5300, 5302, flat) and of the relief variants
+    (5402; ``python -m bench.local_ground``) among 0.003, 0.01, 0.03 and 0.1: the height field's shape error
+    summed over them 0.754, 0.768, 0.889 and 0.884 m; held out (5301, 5303 flat; 5403, 5509, 5511 on 2 m of
+    relief) 1.109, 1.106, 1.136 and 1.225 m. 0.01 and not 0.003: the relief variant of the tune half followed
+    better (0.040 against 0.047 m) and a percent per ten metres says what the terrain is. (A first version weighed
+    every point alike, with a band starting at 3 m: on the flat fourth sweep it climbed into the canopies where
+    ground points were few, 1.03 and 1.49 m of shape error on 5300 and 5301 against 0.63 and 0.14 m for the
+    plane.)"""
     min_vehicle_boxes: int = 30
     """The vehicles' sizes give the scale (when no flight data does) only from at least this many boxes: one box's
     scale errs by about 5 % (the quartiles' spread on generated sequences), and the median of 30 by about 1 %."""
@@ -211,6 +215,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if use.sum() >= 10:
         p2 = refine_weighted(xyz[live][use], noise[live][use])
         plane = p2 if p2[:3] @ plane[:3] > 0 else -p2
+    tilt_sigma = 0.0
     if cfg.local_ground and live.sum() >= 10:
         # the plane RANSAC finds is the largest flat patch; on relief that is a hillside's tangent, tilted and off
         # the mean height: the ground frame's z = 0 is re-levelled to the mean plane of the whole ground
@@ -218,10 +223,11 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         hc0 = C @ plane[:3] + plane[3]
         ok0 = np.isfinite(alt0) & (alt0 > 1.0) & (hc0 > 0)
         s0 = float(np.median(alt0[ok0] / hc0[ok0])) if ok0.sum() >= 3 else 30.0 / h_med
-        plane, sup = level_with_ground(plane, xyz[live], s0, threshold, cfg)
+        plane, sup, tilt_sigma = level_with_ground(plane, xyz[live], noise[live], s0, threshold, cfg)
         use = sup & np.isfinite(noise[live])
     if cfg.level_horizon and use.sum() >= 10:
-        plane = fuse_level_horizon(plane, xyz[live][use], noise[live][use], poses, cfg.horizon_roll_sigma_deg)
+        plane = fuse_level_horizon(plane, xyz[live][use], noise[live][use], poses, cfg.horizon_roll_sigma_deg,
+                                   tilt_sigma)
     inlier = np.zeros(len(xyz), bool)
     inlier[np.flatnonzero(live)[inl_live]] = True
     ratio = float(inl_live.mean())
@@ -250,7 +256,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     ground_model = FLAT
     if cfg.local_ground and live.sum() >= 10:  # the vehicles stand on the local ground (model units)
         g0, _ = fit_ground(s_guess * (xyz[live] - p0) @ B.T, cfg.surface_cell_m, s_guess * threshold,
-                           cfg.surface_start_band_m, cfg.surface_smooth)
+                           cfg.surface_bend, s_guess * noise[live])
         ground_model = Ground(g0.x0 / s_guess, g0.y0 / s_guess, g0.cell / s_guess, g0.z / s_guess)
     veh = _vehicle_scale(layout, frames, poses, B, p0, s_guess, ground_model)
     lat, lon = np.array(frames["latitude"], float)[reg], np.array(frames["longitude"], float)[reg]
@@ -302,8 +308,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     xyz_g = s * xyz @ R.T + t
     ground = FLAT
     if cfg.local_ground and live.sum() >= 10:
-        ground, _ = fit_ground(xyz_g[live], cfg.surface_cell_m, s * threshold, cfg.surface_start_band_m,
-                               cfg.surface_smooth)
+        ground, _ = fit_ground(xyz_g[live], cfg.surface_cell_m, s * threshold, cfg.surface_bend, s * noise[live])
     height_m = ground.above(xyz_g)
     if cfg.local_ground:  # the ground's support is the points on the height field
         inlier = live & (np.abs(height_m) <= s * threshold)
@@ -381,19 +386,23 @@ def plane_basis(plane: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([e1, np.cross(n, e1), n]), -plane[3] * n
 
 
-def level_with_ground(plane: np.ndarray, xyz: np.ndarray, s0: float, threshold: float,
-                      cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """The plane moved to the mean of the local ground, and the points that lie on that ground.
+def level_with_ground(plane: np.ndarray, xyz: np.ndarray, noise: np.ndarray, s0: float, threshold: float,
+                      cfg: Config) -> tuple[np.ndarray, np.ndarray, float]:
+    """The plane moved to the mean of the local ground, the points that lie on that ground, and how far the
+    ground's own tilt is from level (radians, one sigma).
 
     The height field is fitted over the plane (at the provisional scale s0, metres per model unit: the
     altitude's, else a guess; it sets only the field's cell and band), and the new plane is the least-squares
     plane through its nodes that have ground points near them: each area of ground counts once, however many
-    features it gave. On flat ground the nodes lie within noise of the old plane and it barely moves."""
+    features it gave. On flat ground the nodes lie within noise of the old plane and it barely moves. A mean plane
+    through relief of spread σ_h (the nodes about the plane) over an extent L (their RMS distance from their
+    centre) is tilted from level by up to about σ_h / L: relief as long as the area seen shows as a slope, and
+    nothing in the points says which way is level (the cameras' horizon does, ``fuse_level_horizon``)."""
     B, p0 = plane_basis(plane)
     P = s0 * (xyz - p0) @ B.T
-    g, support = fit_ground(P, cfg.surface_cell_m, s0 * threshold, cfg.surface_start_band_m, cfg.surface_smooth)
+    g, support = fit_ground(P, cfg.surface_cell_m, s0 * threshold, cfg.surface_bend, s0 * noise)
     if support.sum() < 10:
-        return plane, support
+        return plane, support, 0.0
     ny, nx = g.z.shape
     i = np.clip(np.rint((P[support, 0] - g.x0) / g.cell).astype(int), 0, nx - 1)
     j = np.clip(np.rint((P[support, 1] - g.y0) / g.cell).astype(int), 0, ny - 1)
@@ -401,32 +410,37 @@ def level_with_ground(plane: np.ndarray, xyz: np.ndarray, s0: float, threshold: 
     seen[j, i] = True
     jj, ii = np.nonzero(seen)
     if len(jj) < 3:
-        return plane, support
+        return plane, support, 0.0
     A = np.column_stack([g.x0 + g.cell * ii, g.y0 + g.cell * jj, np.ones(len(ii))])
     a, b, c = np.linalg.lstsq(A, g.z[jj, ii], rcond=None)[0]
+    sigma_h = float(np.std(g.z[jj, ii] - A @ np.array([a, b, c])))
+    extent = float(np.sqrt(np.mean(np.sum((A[:, :2] - A[:, :2].mean(0)) ** 2, axis=1))))
     # z = a x + b y + c in plane coordinates, Y = s0 B (X - p0): the same plane in the SfM frame
     n_p = np.array([-a, -b, 1.0])
     n_sfm = B.T @ n_p
     d_sfm = -c / s0 - n_sfm @ p0
     k = np.linalg.norm(n_sfm)
-    return np.r_[n_sfm / k, d_sfm / k], support
+    return np.r_[n_sfm / k, d_sfm / k], support, sigma_h / max(extent, g.cell)
 
 
 def fuse_level_horizon(plane: np.ndarray, xyz: np.ndarray, noise: np.ndarray, poses: dict,
-                       roll_sigma_deg: float) -> np.ndarray:
+                       roll_sigma_deg: float, tilt_sigma: float = 0.0) -> np.ndarray:
     """The ground plane with its normal fused with the cameras' level horizon.
 
     Each registered frame's x axis x_i is perpendicular to up up to its roll, so it contributes x_i x_iᵀ / σ² to
     the normal's information; the plane's inliers contribute their spread across the normal weighted by
     1 / noise² (the least-squares plane's information about its tilt). The fused normal minimises the sum of
     both quadratic forms over tilts of the plane's normal, and the plane keeps its point (the inliers' weighted
-    centroid)."""
+    centroid). ``tilt_sigma`` (radians): how far the ground itself may be from level whatever the points say
+    (relief, ``level_with_ground``); it adds to the points' uncertainty about the tilt."""
     n = plane[:3] / np.linalg.norm(plane[:3])
     w = 1.0 / np.maximum(noise, 1e-9) ** 2
     c = (w[:, None] * xyz).sum(0) / w.sum()
     T = np.linalg.svd(np.eye(3) - np.outer(n, n))[0][:, :2]  # the plane's tangent directions
     D = (xyz - c) @ T
     A_plane = (w[:, None] * D).T @ D  # information about the normal's tilt, in the tangent basis
+    if tilt_sigma > 0:
+        A_plane = np.linalg.inv(np.linalg.inv(A_plane) + tilt_sigma ** 2 * np.eye(2))
     X = np.array([qvec_to_rotmat(q)[0] for q, r in zip(poses["qvec"], poses["registered"]) if r])
     A_horizon = X.T @ X / np.radians(roll_sigma_deg) ** 2
     # u = n + T d minimises d' A_plane d + (n + T d)' A_horizon (n + T d)

@@ -5,10 +5,9 @@ regular grid of nodes (metres). A flat ground is the field that is zero everywhe
 gives exactly what the plane alone gave (``pixel_to_plane``), bit for bit. Readers take it from
 ``ground_plane.json``'s ``ground_surface`` (absent in builds made before it: flat).
 
-The cloud stage fits it (``fit``) to the filtered cloud: the ground is the lower envelope of the points, found by
-least squares with a smoothness prior, rejecting points farther than a band from the current surface and
-narrowing the band from a wide start (trees and buildings stand above the band; the band's start lets the
-surface follow relief that the plane leaves outside its inlier distance).
+The cloud stage fits it (``fit``) to the filtered cloud: weighted least squares with a prior on how much the ground
+bends, rejecting points farther than a band (the plane's inlier distance) from the current surface: trees and
+buildings stand above the band, and relief beyond it is reached round by round.
 """
 
 from __future__ import annotations
@@ -112,22 +111,28 @@ class Ground:
 FLAT = Ground()
 
 
+MIN_SIGMA_M = 0.02
+"""No point's height is trusted to better than this (a texture's blur, the ground's own roughness)."""
+
 MAX_NODES = 10_000
 """A field over a wider area gets longer cells, so that it has at most this many nodes: 10 m cells cover 1 km × 1 km
 with them, and the fit's twelve sparse solves took 3.9 s there (50,000 points over 6 km × 6 km, 60 m cells; 22.7 s
 with 40,000 nodes)."""
 
 
-def fit(xyz: np.ndarray, cell: float, band_m: float, start_band_m: float, smooth: float,
+def fit(xyz: np.ndarray, cell: float, band_m: float, bend: float, sigma: np.ndarray | None = None,
         rounds: int = 12) -> tuple[Ground, np.ndarray]:
     """A height field through the ground points among xyz (N, 3, ground frame, metres). Returns it and the points
-    within the final band of it (its support).
+    within the band of it (its support).
 
-    Each round solves the least-squares fit of the nodes to the points within the band of the last surface
-    (starting from z = 0, the plane), with ``smooth`` times the points' mean count per node weighting the second
-    differences of neighbouring nodes (a thin plate: slopes cost nothing, bends do, so the surface bridges the
-    areas without ground points). The band narrows geometrically from ``start_band_m`` to ``band_m`` over the first
-    half of the rounds. The cells are ``cell`` long, or longer where the area would need over ``MAX_NODES``."""
+    Each round solves the weighted least-squares fit of the nodes to the points within ``band_m`` of the last
+    surface (starting from z = 0, the plane): each point weighs 1 / sigma² (its expected height error in metres;
+    by default a band's worth, band_m / 2.5), and the bending of the surface, the second differences of
+    neighbouring nodes, is held to about ``bend`` × cell (a change of slope of ``bend`` from one cell to the next:
+    a thin plate, so slopes cost nothing and bends do, and it bridges the areas without ground points). So the
+    surface leaves the plane only where well-measured points say so: noisy points (a hover's) barely move it. Relief
+    beyond the band is reached round by round, as the surface follows the points at its edge. The cells are
+    ``cell`` long, or longer where the area would need over ``MAX_NODES``."""
     from scipy import sparse
     from scipy.sparse.linalg import spsolve
 
@@ -148,13 +153,13 @@ def fit(xyz: np.ndarray, cell: float, band_m: float, start_band_m: float, smooth
     vals = np.column_stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b]).ravel()
     A = sparse.csr_matrix((vals, (rows, cols)), shape=(n, nx * ny))
     D = _second_differences(nx, ny)
-    lam = smooth * max(n / (nx * ny), 1.0)
-    DtD = lam * (D.T @ D)
+    sig = np.full(len(xyz), band_m / 2.5) if sigma is None else np.asarray(sigma, float)
+    pw = 1.0 / np.maximum(sig[keep], MIN_SIGMA_M) ** 2
+    DtD = (D.T @ D) / (bend * cell) ** 2
     z = np.zeros(nx * ny)
-    for r in range(rounds):
-        band = max(band_m, start_band_m * (band_m / start_band_m) ** (r / max(rounds // 2, 1)))
-        w = (np.abs(P[:, 2] - A @ z) <= band).astype(float)
-        if w.sum() < 3:
+    for _ in range(rounds):
+        w = (np.abs(P[:, 2] - A @ z) <= band_m) * pw
+        if (w > 0).sum() < 3:
             break
         Aw = A.multiply(w[:, None]).tocsr()
         z = spsolve((A.T @ Aw + DtD + 1e-9 * sparse.eye(nx * ny)).tocsc(), Aw.T @ P[:, 2])

@@ -62,23 +62,41 @@ def test_json_round_trip():
 
 
 def test_fit_follows_relief_and_ignores_what_stands_on_it():
-    """Clumped ground points with noise and a third as many points metres up (canopies, roofs): the field follows
-    2 m of relief and keeps a flat ground flat (``cloud.Config.surface_smooth`` quotes these figures)."""
+    """Ground points (clumped, or spread) with noise and a third as many points metres up (canopies, roofs): the
+    field follows 2 m of gentle relief (300 m waves: a slope change of about a percent per 10 m cell, what
+    ``cloud.Config.surface_bend`` expects) and keeps a flat ground flat. Measured: 0.015, 0.063 and 0.015 m RMS on
+    relief, 0.014 and 0.035 m on flat ground."""
     rng = np.random.default_rng(1)
     n = 3000
-    for amplitude, noise in ((2.0, 0.05), (2.0, 0.3), (0.0, 0.05), (0.0, 0.3)):
-        centres = rng.uniform(-150, 150, (60, 2))
-        xy = centres[rng.integers(60, size=n)] + rng.normal(0, 12, (n, 2))
-        z = _relief(xy, amplitude) + rng.normal(0, noise, n)
+    for amplitude, noise, clumped, bar in ((2.0, 0.05, False, 0.04), (2.0, 0.3, False, 0.12), (2.0, 0.05, True, 0.04),
+                                           (0.0, 0.05, True, 0.04), (0.0, 0.3, True, 0.08)):
+        if clumped:
+            centres = rng.uniform(-150, 150, (60, 2))
+            xy = centres[rng.integers(60, size=n)] + rng.normal(0, 12, (n, 2))
+        else:
+            xy = rng.uniform(-150, 150, (n, 2))
+        z = _relief(xy, amplitude, 300.0) + rng.normal(0, noise, n)
         txy = rng.uniform(-150, 150, (n // 2, 2))
-        tz = _relief(txy, amplitude) + rng.uniform(1.5, 12, n // 2)
+        tz = _relief(txy, amplitude, 300.0) + rng.uniform(1.5, 12, n // 2)
         P = np.vstack([np.column_stack([xy, z]), np.column_stack([txy, tz])])
-        g, support = fit(P, 10.0, max(0.15, 2.5 * noise), 3.0, 0.1)
+        g, support = fit(P, 10.0, max(0.15, 2.5 * noise), 0.01, np.full(len(P), noise))
         q = xy[rng.integers(n, size=2000)]
-        err = g.height(q) - _relief(q, amplitude)
+        err = g.height(q) - _relief(q, amplitude, 300.0)
         rms = float(np.sqrt(np.mean(err ** 2)))
-        assert rms < (0.06 if noise < 0.1 else 0.15), (amplitude, noise, rms)
-        assert support[:n].mean() > 0.95 and support[n:].mean() < 0.02, (amplitude, noise)
-        # the plane alone: the relief itself
-        if amplitude:
-            assert np.sqrt(np.mean(_relief(q, amplitude) ** 2)) > 5 * rms
+        assert rms < bar, (amplitude, noise, clumped, rms)
+        assert support[:n].mean() > 0.95 and support[n:].mean() < 0.02, (amplitude, noise, clumped)
+        if amplitude:  # the plane alone would miss by the relief itself
+            assert np.sqrt(np.mean(_relief(q, amplitude, 300.0) ** 2)) > 10 * rms
+
+
+def test_noisy_points_keep_to_the_plane():
+    """The same few points moved 1 m: well measured, the field follows them; measured to 1 m, it barely moves
+    (each point weighs 1 / sigma², the bending prior does not change). Measured: 1.08 m at the centre against 0.40 m."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-60, 60, (2000, 2))
+    z = np.where(np.hypot(xy[:, 0], xy[:, 1]) < 20, 1.0, 0.0)  # a 1 m bump, 40 m across
+    P = np.column_stack([xy, z])
+    sharp, _ = fit(P, 10.0, 1.5, 0.01, np.full(len(P), 0.05))
+    vague, _ = fit(P, 10.0, 1.5, 0.01, np.full(len(P), 1.0))
+    centre = np.zeros((1, 2))
+    assert sharp.height(centre)[0] > 0.6 and vague.height(centre)[0] < 0.5 * sharp.height(centre)[0]
