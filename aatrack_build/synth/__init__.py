@@ -415,7 +415,8 @@ def run(cfg: Config, layout: Layout, manifest) -> Path:
            "licenses": [], "categories": CATEGORIES, "annotations": [records[k] for k in order]}
     (src_tmp / "annotations.json").write_text(json.dumps(ann))
     _write_truth(world, rows_all, truth_tmp)
-    scene_trimesh(world.lay, world.trees, world.buildings, cfg.scene_extent_m).export(truth_tmp / "scene.ply")
+    scene_trimesh(world.lay, world.trees, world.buildings, cfg.scene_extent_m, world.terrain).export(
+        truth_tmp / "scene.ply")
     pictures.preview(world, rows_all, src_tmp / "images", truth_tmp / "preview.jpg")
     big = cfg.scene_extent_m > 110  # the default scene keeps its picture's framing
     pictures.topview(world, rows_all, truth_tmp / "topview.png", half=cfg.scene_extent_m if big else 70.0,

@@ -69,11 +69,11 @@ def remap_points(src: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -
 
 
 def terrain_mesh(terrain, extent: float) -> tuple[np.ndarray, np.ndarray]:
-    """The ground's triangles: the terrain's nodes, and a skirt out to ``extent`` at the edge heights (the field
-    holds its edge value outside)."""
+    """The ground's triangles over ±extent: the terrain's nodes within it, and a skirt out to it at the edge heights
+    where it reaches beyond them (the field holds its edge value outside)."""
     ny, nx = terrain.z.shape
-    xs = np.r_[-extent, terrain.x0 + terrain.cell * np.arange(nx), extent]
-    ys = np.r_[-extent, terrain.y0 + terrain.cell * np.arange(ny), extent]
+    xs = np.unique(np.clip(np.r_[-extent, terrain.x0 + terrain.cell * np.arange(nx), extent], -extent, extent))
+    ys = np.unique(np.clip(np.r_[-extent, terrain.y0 + terrain.cell * np.arange(ny), extent], -extent, extent))
     xx, yy = np.meshgrid(xs, ys)
     V = np.column_stack([xx.ravel(), yy.ravel(), terrain.height(np.column_stack([xx.ravel(), yy.ravel()]))])
     w = len(xs)

@@ -275,10 +275,16 @@ def building_mesh(lay: Layout2D, rng: np.random.Generator) -> Mesh:
     return _concat(parts)
 
 
-def scene_trimesh(lay: Layout2D, trees: Mesh, buildings: Mesh, extent: float) -> trimesh.Trimesh:
-    """The static scene as one coloured trimesh (for PLY export and viewers)."""
-    g = trimesh.Trimesh([[-extent, -extent, 0], [extent, -extent, 0], [extent, extent, 0], [-extent, extent, 0]],
-                        [[0, 1, 2], [0, 2, 3]], process=False)
+def scene_trimesh(lay: Layout2D, trees: Mesh, buildings: Mesh, extent: float, ground=None) -> trimesh.Trimesh:
+    """The static scene as one coloured trimesh (for PLY export and viewers); ``ground``: the terrain's relief
+    (``terrain``), the renderer's ground mesh within ±extent."""
+    if ground is None or ground.flat:
+        g = trimesh.Trimesh([[-extent, -extent, 0], [extent, -extent, 0], [extent, extent, 0], [-extent, extent, 0]],
+                            [[0, 1, 2], [0, 2, 3]], process=False)
+    else:
+        from .render import terrain_mesh
+
+        g = trimesh.Trimesh(*terrain_mesh(ground, extent), process=False)
     g.visual.face_colors = [110, 130, 90, 255]
     out = [g]
     for m in (trees, buildings):

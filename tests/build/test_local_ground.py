@@ -6,6 +6,8 @@ the cloud's ground points, the plane alone 0.331 m there; ground AbsRel with the
 
 import json
 
+import trimesh
+
 from aatrack_build import quality
 from aatrack_build.pipeline import Pipeline
 from aatrack_core import manifest as mf
@@ -48,6 +50,7 @@ def test_relief_is_followed_by_the_local_ground(tmp_path):
     p.run(until="depth")
     lay = p.layout
     assert (lay.truth / "ground.json").exists()
+    assert trimesh.load(str(lay.truth / "scene.ply"), process=False).vertices[:, 2].min() < -0.5  # the relief in it
     plane = json.loads(lay.ground_plane.read_text())
     assert plane["ground_relief_m"][1] - plane["ground_relief_m"][0] > 0.8  # the field has the relief's size
     shape = quality.ground_shape(lay)
