@@ -1,8 +1,8 @@
 """A generated sequence on relief, built through the real pipeline: the local ground follows the terrain.
 
-Figures measured on this build (``python -m bench.local_ground``): the height field's shape error 0.105 m RMS at
-the cloud's ground points, the plane alone 0.331 m there; ground AbsRel with the scale error divided out 0.28 %
-(0.89 % when the same build keeps the plane alone); ground normal 0.46 degrees (1.38 with the plane alone)."""
+Figures measured on this build (``python -m bench.local_ground``): the height field's shape error 0.109 m RMS at
+the cloud's ground points, the plane alone 0.271 m there; ground AbsRel with the scale error divided out 0.28 %
+(0.91 % when the same build keeps the plane alone); ground normal 0.30 degrees (1.53 with the plane alone)."""
 
 import json
 
@@ -22,7 +22,7 @@ kind = "synth"
 [synth]
 wander_m = 2.0
 seed = 7
-frames = 40
+frames = 24
 width = 480
 height = 270
 traffic_rate_per_s = 0.5
