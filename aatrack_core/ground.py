@@ -34,10 +34,11 @@ class Ground:
     def __post_init__(self):
         if self.z is None:
             object.__setattr__(self, "z", np.zeros((1, 1)))
+        object.__setattr__(self, "_flat", not np.any(self.z))  # asked on every projection: once here
 
     @property
     def flat(self) -> bool:
-        return not np.any(self.z)
+        return self._flat
 
     def height(self, xy: np.ndarray) -> np.ndarray:
         """Ground height (metres, ground frame) under points xy (N, 2)."""
