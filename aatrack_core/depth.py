@@ -59,8 +59,27 @@ class DepthMaps:
         """The frame's arrays (depth, structure, valid) and camera (R, t, K, stride)."""
         return self._load(frame)
 
+    def structure_depth(self, frame: int) -> tuple[np.ndarray, float]:
+        """The grid's depth where structure is seen and +inf elsewhere (float32), and its smallest value: made once
+        per loaded frame, for the occlusion masks of every object tracked through it."""
+        g = self._load(frame)
+        if "structure_depth" not in g:
+            sd = np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32)
+            g["structure_depth"] = (sd, float(sd.min(initial=np.inf)))
+        return g["structure_depth"]
+
     def at(self, frame: int, uv: np.ndarray) -> np.ndarray:
         """z-depth at pixel positions uv (N, 2) (image frame, continuous coordinates)."""
+        return self._lookup(frame, uv, exact_ground=True)
+
+    def structure_at(self, frame: int, uv: np.ndarray) -> np.ndarray:
+        """Like ``at``, but +inf where the ground is seen: the depth of what stands on it, for occlusion tests. A
+        point above the ground is never hidden by the ground itself wherever the pixel's ray is steeper than the
+        ground (where ``Ground.intersect`` converges: the ray meets the surface once, behind the point), so such a
+        test needs no ray-surface intersection for the ground's pixels."""
+        return self._lookup(frame, uv, exact_ground=False)
+
+    def _lookup(self, frame: int, uv: np.ndarray, exact_ground: bool) -> np.ndarray:
         g = self._load(frame)
         uv = np.asarray(uv, np.float64).reshape(-1, 2)
         s = g["stride"]
@@ -71,7 +90,7 @@ class DepthMaps:
         out = g["depth"][ri, ci].copy()
         ground = ~g["structure"][ri, ci]
         if ground.any():
-            out[ground] = ground_depth(g["K"], g["R"], g["t"], uv[ground], self.ground)
+            out[ground] = ground_depth(g["K"], g["R"], g["t"], uv[ground], self.ground) if exact_ground else np.inf
         out[~(inside & g["valid"][ri, ci])] = np.nan
         return out
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from .geometry import pixel_to_plane
 
@@ -41,19 +42,14 @@ class Ground:
         return self._flat
 
     def height(self, xy: np.ndarray) -> np.ndarray:
-        """Ground height (metres, ground frame) under points xy (N, 2)."""
-        xy = np.atleast_2d(np.asarray(xy, float))
+        """Ground height (metres, ground frame) under points xy (N, 2): bilinear between the nodes, the edge
+        nodes' values beyond them (``scipy.ndimage.map_coordinates``, order 1, mode ``nearest``: one call, a third of
+        the time of the same sums in numpy for the few points a tracker step asks about)."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
         if self.flat:
             return np.zeros(len(xy))
-        ny, nx = self.z.shape
-        gx = np.clip((xy[:, 0] - self.x0) / self.cell, 0, nx - 1)
-        gy = np.clip((xy[:, 1] - self.y0) / self.cell, 0, ny - 1)
-        i = np.minimum(np.floor(gx).astype(int), max(nx - 2, 0))
-        j = np.minimum(np.floor(gy).astype(int), max(ny - 2, 0))
-        a, b = gx - i, gy - j
-        i1, j1 = np.minimum(i + 1, nx - 1), np.minimum(j + 1, ny - 1)
-        z = self.z
-        return ((1 - a) * (1 - b) * z[j, i] + a * (1 - b) * z[j, i1] + (1 - a) * b * z[j1, i] + a * b * z[j1, i1])
+        return ndimage.map_coordinates(self.z, [(xy[:, 1] - self.y0) / self.cell, (xy[:, 0] - self.x0) / self.cell],
+                                       order=1, mode="nearest")
 
     def above(self, X: np.ndarray) -> np.ndarray:
         """Height of points X (N, 3) above the ground under them."""
@@ -76,21 +72,24 @@ class Ground:
         if self.flat:
             return X, s
         C = -R.T @ t
-        rw = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))]) @ R
-        ok = np.isfinite(s)
+        at = np.flatnonzero(np.isfinite(s))  # the rays still iterated, and their rays, points and distances
+        rw = np.column_stack([(uv[at, 0] - K[0, 2]) / K[0, 0], (uv[at, 1] - K[1, 2]) / K[1, 1], np.ones(len(at))]) @ R
+        rn, Xa, sa = np.linalg.norm(rw, axis=1), X[at], s[at]
         for _ in range(iterations):
-            if not ok.any():
+            if not len(at):
                 break
-            zt = self.height(X[ok, :2]) + offset
             with np.errstate(divide="ignore", invalid="ignore"):
-                s_new = (zt - C[2]) / rw[ok, 2]
+                s_new = (self.height(Xa[:, :2]) + offset - C[2]) / rw[:, 2]
             s_new = np.where(s_new > 0, s_new, np.nan)
-            step = np.abs(s_new - s[ok]) * np.linalg.norm(rw[ok], axis=1)
-            s[ok] = s_new
-            X[ok] = C + s_new[:, None] * rw[ok]
+            step = np.abs(s_new - sa) * rn
+            sa = s_new
+            Xa = C + s_new[:, None] * rw
+            s[at], X[at] = sa, Xa
             if not np.nanmax(step, initial=0.0) > tol_m:
                 break
-            ok &= np.isfinite(s)
+            keep = np.isfinite(sa)
+            if not keep.all():
+                at, rw, rn, Xa, sa = at[keep], rw[keep], rn[keep], Xa[keep], sa[keep]
         return X, s
 
     def to_json(self) -> dict:

@@ -7,19 +7,20 @@ map cells to image pixels, the best box and a confidence), optionally searched
 over given relative ``scales`` only; ``score_many`` does several search areas of
 one image at once; ``update(image, centre, size)`` learns at a position the
 caller chooses — the particle filters override the model's own maximum with
-their estimate. Each takes an optional ``mask`` (an array over the image, or
-anything with its ``shape`` that slices and converts like one, at the image's
-resolution or a coarser one, 1 where a pixel may be used, 0 where it may not):
-the 3d filter masks the structure
-that stands in front of the object, so an occluder is neither learnt nor
-matched. A model may declare the score-map peak it typically shows on its
+their estimate — and may take its sample from the frame's score map, handed
+over as ``search``, instead of extracting the patch again. Each takes an
+optional ``mask`` (an array over the image, or anything with its ``shape``
+that slices and converts like one, at the image's resolution or a coarser
+one, 1 where a pixel may be used, 0 where it may not): the 3d filter masks
+the structure that stands in front of the object, so an occluder is neither
+learnt nor matched. A model may declare the score-map peak it typically shows on its
 target (``params.typical_peak``); the particle filters' flat-score and
 reappearance thresholds are fractions of it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import cv2
@@ -55,6 +56,24 @@ class DCFParams:
     typical_peak: float = 0.63
     """Median score-map peak while tracking (seq1, 10 objects, 3d variant): the particle filters set their
     flat-score and reappearance thresholds as fractions of it."""
+    reuse_search: bool = True
+    """Learn from the search area's features, shifted to the estimate (in the Fourier domain, as ECO trains on its
+    detection sample), when ``update`` is handed the frame's score map and the estimate lies within
+    ``reuse_max_shift`` of the map's centre at a side within ``reuse_max_side_change`` of it; otherwise extract a
+    patch at the estimate. Saves one feature extraction of every learnt frame: a third of the 3d filter's, a quarter
+    of the original's. Side by side on the same build (both models, three variants, five runs; f_final extracting a
+    patch -> shifting the search area's features, dcf original / 2d / 3d, then deep): seq0 0.383 / 0.408 / 0.493 ->
+    0.409 / 0.407 / 0.505 and 0.446 / 0.482 / 0.537 -> 0.451 / 0.482 / 0.540; seq1 0.373 / 0.408 / 0.514 -> 0.393 /
+    0.399 / 0.528 and 0.440 / 0.443 / 0.506 -> 0.440 / 0.452 / 0.515. On a fifth sweep (5600-5603, built after the
+    choice and untouched by it; two runs), pooled: dcf 0.541 / 0.553 / 0.639 -> 0.540 / 0.548 / 0.640, deep 0.539 /
+    0.562 / 0.611 -> 0.536 / 0.558 / 0.614: the same within the runs' noise, at one extraction fewer. Moving the
+    features by whole cells instead, the cells from beyond the search area weighted 0 and the window laid at the
+    estimate, lost more seeds of the synthetic car pulling away (``tests/track/test_occlusion_3d.py``; 3 of 10
+    against 2, and 1 extracting): left out."""
+    reuse_max_shift: float = 0.25
+    """... the largest shift as a fraction of the search area's side (the Hann window fades the wrapped-round edge)."""
+    reuse_max_side_change: float = 0.05
+    """... and the largest relative change of the search area's side."""
 
 
 @dataclass
@@ -64,6 +83,8 @@ class ScoreMap:
     cell_px: float  # image pixels per map cell
     box: np.ndarray  # (x, y, w, h) of the best position at the best scale
     confidence: float
+    sample: np.ndarray | None = field(default=None, repr=False)
+    """The best scale's windowed, transformed features (the model's own, for ``update(..., search=)``)."""
 
     def to_pixels(self, ij: np.ndarray) -> np.ndarray:
         """Map cells (row, col) -> image pixels (u, v)."""
@@ -76,7 +97,7 @@ class ScoreMap:
         sig = max(sigma_px / self.cell_px, 0.5)
         s = cv2.GaussianBlur(np.clip(self.scores, 0, None), (0, 0), sig)
         s *= max(float(self.scores.max()), 1e-6) / max(float(s.max()), 1e-6)
-        return ScoreMap(s, self.centre, self.cell_px, self.box, self.confidence)
+        return ScoreMap(s, self.centre, self.cell_px, self.box, self.confidence, self.sample)
 
     def local_max(self, uv: np.ndarray, radius_px: float) -> float:
         """Highest score within radius_px of an image position."""
@@ -102,6 +123,12 @@ class ScoreMap:
         v = (s[y0, x0] * (1 - fx) * (1 - fy) + s[y0, x0 + 1] * fx * (1 - fy) + s[y0 + 1, x0] * (1 - fx) * fy
              + s[y0 + 1, x0 + 1] * fx * fy)
         return np.where(ok, v, 0.0)
+
+
+@lru_cache(maxsize=4)
+def _freqs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integer frequencies of an (n, n) real FFT's rows (n, 1) and columns (1, n // 2 + 1)."""
+    return np.fft.fftfreq(n, 1 / n)[:, None], np.fft.rfftfreq(n, 1 / n)[None, :]
 
 
 @lru_cache(maxsize=8)
@@ -207,20 +234,40 @@ class DCF:
         return cv2.warpAffine(image, M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
 
-    def _mask_patch(self, mask, image, centre, side):
-        """The caller's mask over the search area, size x size (the mask may be coarser than the image)."""
-        return self._patch(np.asarray(mask, np.float32), centre, side, mask.shape[1] / image.shape[1])
+    def _mask_crop(self, mask, image, centre, side):
+        """The mask's cells under the search area and a cell round it (within the mask), float32, with the crop's
+        first column and row and the mask's cells per image pixel; None for a search area off the mask."""
+        k = mask.shape[1] / image.shape[1]
+        c0, r0 = max(int((centre[0] - side / 2) * k) - 1, 0), max(int((centre[1] - side / 2) * k) - 1, 0)
+        c1 = min(int((centre[0] + side / 2) * k) + 2, mask.shape[1])
+        r1 = min(int((centre[1] + side / 2) * k) + 2, mask.shape[0])
+        if c1 <= c0 or r1 <= r0:
+            return None, 0, 0, k
+        return np.asarray(mask[r0:r1, c0:c1], np.float32), c0, r0, k
+
+    def _mask_patch(self, mask, image, centre, side, crop=None):
+        """The caller's mask over the search area, size x size (the mask may be coarser than the image), resampled
+        from its crop there (``_mask_crop``): a search area reads a few hundred of the mask's cells, and thresholding
+        and warping the whole structure mask took a tenth of the 3d filter's time."""
+        crop = crop or self._mask_crop(mask, image, centre, side)
+        a, c0, r0, k = crop
+        if a is None:  # off the mask: the whole mask, its border replicated
+            a, c0, r0 = np.asarray(mask, np.float32), 0, 0
+        n = self.p.size
+        s = side / n * k
+        M = np.array([[s, 0, (centre[0] - side / 2) * k - c0], [0, s, (centre[1] - side / 2) * k - r0]], np.float32)
+        return cv2.warpAffine(a, M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
 
     def _usable(self, mask, image, centre, side):
         """(n, n) fraction of each feature cell's pixels the caller's mask allows (1 without a mask)."""
         if mask is None:
             return 1.0
-        k = mask.shape[1] / image.shape[1]  # the search area's cells of the mask: all usable is the common case
-        c0, r0 = max(int((centre[0] - side / 2) * k) - 1, 0), max(int((centre[1] - side / 2) * k) - 1, 0)
-        c1, r1 = int((centre[0] + side / 2) * k) + 2, int((centre[1] + side / 2) * k) + 2
-        if c1 <= c0 or r1 <= r0 or mask[r0:r1, c0:c1].min(initial=1.0) >= 1.0:
+        crop = self._mask_crop(mask, image, centre, side)
+        if crop[0] is None or crop[0].min(initial=1.0) >= 1.0:  # all usable is the common case
             return 1.0
-        return cv2.resize(self._mask_patch(mask, image, centre, side), (self.n, self.n), interpolation=cv2.INTER_AREA)
+        return cv2.resize(self._mask_patch(mask, image, centre, side, crop), (self.n, self.n),
+                          interpolation=cv2.INTER_AREA)
 
     def _feat(self, image, centre, side, mask=None):
         return self._feats(image, [(centre, side, mask)])[0]
@@ -272,6 +319,20 @@ class DCF:
         s = self._respond(X)
         self.peak0 = float(s.max()) or 1.0
 
+    def _shifted(self, sm: ScoreMap | None, centre, side) -> np.ndarray | None:
+        """The score map's features moved so that ``centre`` is their centre cell (a phase ramp on the windowed
+        sample, the sub-cell shift included, as ECO shifts its detection sample), or None where they do not cover a
+        search area of ``side`` there."""
+        if sm is None or sm.sample is None:
+            return None
+        n = self.n
+        d = (np.asarray(centre, float) - sm.centre) / sm.cell_px  # cells (x, y)
+        far = np.abs(d).max() > self.p.reuse_max_shift * n
+        if far or abs(side / (sm.cell_px * n) - 1) > self.p.reuse_max_side_change:
+            return None
+        ky, kx = _freqs(n)
+        return sm.sample * np.exp(2j * np.pi * (ky * d[1] + kx * d[0]) / n).astype(np.complex64)
+
     def _respond(self, X):
         R = sfft.irfft2((self.A * X).sum(0) / self.B, s=(self.n, self.n), axes=(-2, -1))
         return np.fft.fftshift(R) / self.peak0
@@ -296,22 +357,25 @@ class DCF:
                 s = self._respond(x).astype(np.float32)
                 pk = float(s.max())
                 if best is None or pk > best[0]:
-                    best = (pk, s, side * sc, sc)
+                    best = (pk, s, side * sc, sc, x)
             out.append(self._score_map(np.asarray(centre, float), np.asarray(size, float), *best))
         return out
 
-    def _score_map(self, centre, size, pk, s, side, sc) -> ScoreMap:
-        """The best scale's response -> the score map with its sub-cell peak, the scaled box and the confidence."""
+    def _score_map(self, centre, size, pk, s, side, sc, x) -> ScoreMap:
+        """The best scale's response -> the score map with its sub-cell peak, the scaled box and the confidence
+        (and its features x, for learning)."""
         n = self.n
         i, j = np.unravel_index(np.argmax(s), s.shape)
         cell = side / n
         pos = centre + (np.array([j + _subcell(s[i, :], j), i + _subcell(s[:, j], i)]) - n / 2) * cell
         new_size = size * (1 - self.p.scale_smoothing + self.p.scale_smoothing * sc)
         box = np.r_[pos - new_size / 2, new_size]
-        return ScoreMap(s, centre.copy(), cell, box, float(np.clip(pk, 0, 1.5)))
+        return ScoreMap(s, centre.copy(), cell, box, float(np.clip(pk, 0, 1.5)), x)
 
-    def update(self, image: np.ndarray, centre, size, confidence: float, mask=None) -> None:
-        """Learn at the given position (the caller's estimate), only from valid frames."""
+    def update(self, image: np.ndarray, centre, size, confidence: float, mask=None, search: ScoreMap | None = None
+               ) -> None:
+        """Learn at the given position (the caller's estimate), only from valid frames. ``search``: a score map
+        of this image; its features, shifted to the estimate, are the sample when they cover it (``reuse_search``)."""
         self.centre = np.asarray(centre, float)
         self.size = np.asarray(size, float)
         if confidence < self.p.update_threshold:
@@ -320,7 +384,9 @@ class DCF:
         if self.frames_seen % self.p.update_every:
             return
         side = self.p.search_scale * np.sqrt(self.size[0] * self.size[1])
-        X = self._feat(image, self.centre, side, mask)
+        X = self._shifted(search, self.centre, side) if self.p.reuse_search else None
+        if X is None:
+            X = self._feat(image, self.centre, side, mask)
         eta = self.p.learning_rate
         self.A = (1 - eta) * self.A + eta * self.Y[None] * np.conj(X)
         self.B = (1 - eta) * self.B + eta * ((X * np.conj(X)).real.sum(0) + self.p.lam)

@@ -228,6 +228,9 @@ def flat(sm: ScoreMap, peak: float, spread: float) -> bool:
 class Original:
     """The appearance model alone: position = maximum of its score map."""
 
+    deterministic = True
+    """Draws nothing: every run of it on an object gives the same result, so the protocol's runs need one."""
+
     def __init__(self, model, seq, rng, params=None):
         self.m, self.seq = model, seq
 
@@ -238,12 +241,14 @@ class Original:
         img = self.seq.image(f)
         sm = self.m.score(img)
         b = sm.box
-        self.m.update(img, b[:2] + b[2:] / 2, b[2:], sm.confidence)
+        self.m.update(img, b[:2] + b[2:] / 2, b[2:], sm.confidence, search=sm)
         return b, sm.confidence, {"score": sm}
 
 
 class PF2D:
     """Particle filter in image space over the score map (multi-modal: clusters, closest to the prediction)."""
+
+    deterministic = False
 
     def __init__(self, model, seq, rng, params: PF2DParams = PF2DParams()):
         self.m, self.seq, self.rng, self.p = model, seq, rng, params
@@ -276,7 +281,7 @@ class PF2D:
             self.est = c
             self.size = sm.box[2:]
             conf = sm.local_max(c, p.confidence_radius_frac * sz)
-            self.m.update(img, c, self.size, conf)
+            self.m.update(img, c, self.size, conf, search=sm)
             return np.r_[c - self.size / 2, self.size], conf, {"score": sm, "particles": self.X[:, :2],
                                                                "clusters": [], "occluded": False}
         self.X[:, :2] += self.X[:, 2:] + rng.normal(0, p.pos_noise_frac * sz, (n, 2))
@@ -304,7 +309,7 @@ class PF2D:
         self.est = wmean(self.X[best, :2], self.w[best])
         self.size = sm.box[2:]
         conf = sm.local_max(self.est, p.confidence_radius_frac * sz)
-        self.m.update(img, self.est, self.size, conf)
+        self.m.update(img, self.est, self.size, conf, search=sm)
         return np.r_[self.est - self.size / 2, self.size], conf, {"score": sm, "particles": self.X[:, :2],
                                                                   "clusters": cluster_summary(self.X[:, :2], self.w, cl),
                                                                   "occluded": False}
@@ -411,9 +416,10 @@ class PF3D:
     hidden -> coast (HIDDEN) or correct (weight, resample, cluster) -> learn iff VISIBLE or REACQUIRED -> report.
     """
 
+    deterministic = False
+
     def __init__(self, model, seq, rng, params: PF3DParams = PF3DParams()):
         self.m, self.seq, self.rng, self.p = model, seq, rng, params
-        self._sd = (None, None, np.inf)  # (frame, structure depth grid, its nearest value), for the masks
 
     def init(self, f, box, class_id: int = 1):
         self.dims = CLASS_DIMS.get(class_id, CLASS_DIMS[1])
@@ -514,8 +520,7 @@ class PF3D:
         uv, z = self.seq.project(f, self.X[:, :2], self.hz)
         size = self.size_z / max(pz[0], 1e-3)
         sm = self.m.score(img, puv[0], size, mask=self._mask(f, pz[0]), scales=p.model_scales)
-        d = self.seq.depth.at(f, uv)
-        occ_p = np.isfinite(d) & (d < z - p.occlusion_margin_m)
+        occ_p = self._behind(f, uv, z)
         cl = clusters(uv, self.w, p.cluster_radius_frac * float(np.sqrt(size.prod())))
         euv, _ = self.seq.project(f, self.est, self.hz)
         near = closest_cluster(uv, self.w, cl, euv[0])
@@ -606,11 +611,7 @@ class PF3D:
         less the margin; None when there is none (or masking is off)."""
         if not self.p.mask_structure or not np.isfinite(z):
             return None
-        if self._sd[0] != f:  # the frame's structure depth, once per frame
-            g = self.seq.depth.grid(f)
-            sd = np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32)
-            self._sd = (f, sd, float(sd.min()))
-        _, sd, nearest = self._sd
+        sd, nearest = self.seq.depth.structure_depth(f)
         if nearest >= z - self.p.occlusion_margin_m:
             return None
         return DepthMask(sd, z - self.p.occlusion_margin_m)
@@ -619,8 +620,11 @@ class PF3D:
         """Fraction of the object's box (a grid of n x n points) behind structure nearer than the object."""
         g = (np.arange(n) + 0.5) / n - 0.5
         U, V = np.meshgrid(uv[0] + g * size[0], uv[1] + g * size[1])
-        d = self.seq.depth.at(f, np.column_stack([U.ravel(), V.ravel()]))
-        return float((np.isfinite(d) & (d < z - self.p.occlusion_margin_m)).mean())
+        return float(self._behind(f, np.column_stack([U.ravel(), V.ravel()]), z).mean())
+
+    def _behind(self, f, uv, z) -> np.ndarray:
+        """Per pixel: structure stands occlusion_margin_m nearer than depth z there."""
+        return self.seq.depth.structure_at(f, uv) < z - self.p.occlusion_margin_m
 
     def _output(self, f, sm: ScoreMap, xy, vis: Vis, reasons, particles=None, clusters=None):
         """The report: box, confidence and the frame's info. A measured frame refines the size from the model's
@@ -632,7 +636,7 @@ class PF3D:
             self.size_z = 0.9 * self.size_z + 0.1 * sm.box[2:] * z[0]
         conf = sm.local_max(uv[0], self.p.confidence_radius_frac * float(np.sqrt(size.prod())))
         if vis in (Vis.VISIBLE, Vis.REACQUIRED):
-            self.m.update(self.seq.image(f), uv[0], size, conf, mask=self._mask(f, z[0]))
+            self.m.update(self.seq.image(f), uv[0], size, conf, mask=self._mask(f, z[0]), search=sm)
         else:
             conf *= 0.5
         box_size = self._cuboid_size(f, xy) if self.p.box_from_cuboid else None

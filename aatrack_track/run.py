@@ -68,9 +68,14 @@ def filter_params(overrides) -> PF3DParams:
 
 
 def track_object(seq: Sequence, tid: int, variant: str, appearance: str, seed: int, keep_debug: bool = False,
-                 params=()) -> dict:
+                 params=(), model_params=()) -> dict:
+    """One run of a variant on one object. ``params``: overrides of the 3d filter's parameters; ``model_params``:
+    of the appearance model's ((field, value) pairs)."""
     obj = seq.object(tid)
     cls, app_params = APPEARANCE[appearance]
+    if model_params:
+        app_params = mf.build_config(type(app_params), {**asdict(app_params), **dict(model_params)},
+                                     f"{appearance} parameters")
     rng = np.random.default_rng(seed)
     if variant == "3d":
         tr = VARIANTS[variant](cls(app_params), seq, rng, filter_params(params))
@@ -138,6 +143,7 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
     every object of them all. With ``ray`` (a cluster address, or '' / 'local'), each job is a Ray task."""
     filter_params(cfg.params)  # a bad override fails here, not in a worker
     jobs = []
+    copies: dict[tuple, list[int]] = {}  # a deterministic variant's job -> the seeds of its other runs
     label, scored = {}, {}
     for name in names:
         seq = _sequence(name, str(root), cfg.ground_truth)
@@ -151,9 +157,11 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
                 continue
             for v in cfg.variants:
                 for a in cfg.appearance:
-                    for r in range(cfg.runs):
-                        jobs.append((name, str(root), cfg.ground_truth, tid, v, a, cfg.seed + 1000 * r + tid,
-                                     cfg.params))
+                    seeds = [cfg.seed + 1000 * r + tid for r in range(cfg.runs)]
+                    if VARIANTS[v].deterministic:  # its runs are one run's copies: tracked once
+                        copies[(name, tid, v, a, seeds[0])] = seeds[1:]
+                        seeds = seeds[:1]
+                    jobs += [(name, str(root), cfg.ground_truth, tid, v, a, s, cfg.params) for s in seeds]
     if len(set(label.values())) < len(label):
         raise ConfigError(f"two of the sequences share a manifest name: {', '.join(names)}")
     workers = cfg.workers or min(os.cpu_count() or 1, 2)
@@ -174,6 +182,7 @@ def run_all(names: list[str], root: Path, cfg: RunConfig = RunConfig(), out_dir:
     else:
         for j in progress(jobs, "tracking"):
             results.append(_job(j))
+    results += [r[:4] + (s,) + r[5:] for r in results for s in copies.get(tuple(r[:5]), ())]
     results = [(label[r[0]],) + tuple(r[1:]) for r in results]
     seqs = [label[n] for n in names]
     groups = {n: [r for r in results if r[0] == n] for n in seqs}

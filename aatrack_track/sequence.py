@@ -50,11 +50,12 @@ class Sequence:
         self.R = [qvec_to_rotmat(q) if r else None for q, r in zip(poses["qvec"], poses["registered"])]
         self.t = [np.asarray(t) for t in poses["tvec"]]
         self.K = [intrinsics_matrix(*v) for v in zip(poses["fx"], poses["fy"], poses["cx"], poses["cy"])]
-        # depth grids are decompressed once per process, like the frames (0.8 MB a frame at 960x540), within
-        # about 1.5 GB a process (a 1920x1080 sequence keeps its most recent frames)
+        # depth grids are decompressed once per process, like the frames (1.3 MB a frame at 960x540 with the
+        # structure depth the masks read), within about 1.5 GB a process (a 1920x1080 sequence keeps its most
+        # recent frames)
         grid = schema.read_parquet(lay.depth_index, "depth_index", columns=["grid_width", "grid_height"]).to_pydict()
         cells = max(max(grid["grid_width"]) * max(grid["grid_height"]), 1)
-        n = int(min(len(self.frames["frame"]), max(16, 1.5e9 // (6 * cells))))  # float32 depth + two masks
+        n = int(min(len(self.frames["frame"]), max(16, 1.5e9 // (10 * cells))))  # two float32 depths, two masks
         self.ground = Ground.load(lay.ground_plane)
         self.depth = DepthMaps(lay.depth, cache_frames=n, ground=self.ground)
         _, self.image_dir = mf.input_paths(manifest, lay)

@@ -323,7 +323,7 @@ def depth_bake() -> dict:
 def tracker_speed() -> dict:
     """Tracker steps per second per variant and appearance model over every object of BENCH_SEQ (frames and
     depth grids decoded beforehand, so decode excluded; 'decode included' adds the measured JPEG and depth decode
-    time per frame), one process, median of three rounds."""
+    time per frame), one process, every variant on an object before the next object, median of three rounds."""
     import cv2
     import numpy as np
 
@@ -347,21 +347,27 @@ def tracker_speed() -> dict:
     decode += depth_decode
     out = {"objects": len(objs), "decode_ms_per_frame": round(1000 * decode, 2),
            "of_which_depth_ms": round(1000 * depth_decode, 2)}
-    # the 3d filter also as it was before it scored at the unit scale only (the appearance model's scale search at
-    # the prediction and in every search window), side by side
-    runs_of = {"original": ("original", ()), "2d": ("2d", ()), "3d": ("3d", ()),
-               "3d_model_scales": ("3d", (("model_scales", None), ("redetect_scales", None)))}
+    # side by side: the 3d filter as it was before it scored at the unit scale only (the appearance model's scale
+    # search at the prediction and in every search window), and every variant with the model extracting a patch for
+    # each update instead of learning from the search area's features (``reuse_search``)
+    extract = (("reuse_search", False),)
+    runs_of = {"original": ("original", (), ()), "2d": ("2d", (), ()), "3d": ("3d", (), ()),
+               "3d_model_scales": ("3d", (("model_scales", None), ("redetect_scales", None)), ()),
+               "original_extracting_updates": ("original", (), extract), "2d_extracting_updates": ("2d", (), extract),
+               "3d_extracting_updates": ("3d", (), extract)}
     rates: dict[tuple[str, str], list[tuple[int, float]]] = {}
-    for _ in range(3):  # rounds over every variant side by side; the median round is reported (the machine is shared)
-        for app in ("dcf", "deep"):
-            for v, (variant, params) in runs_of.items():
-                n, t = 0, 0.0
-                for o in objs:
+    for _ in range(3):  # rounds; the median round is reported (the machine is shared)
+        steps: dict[tuple[str, str], list[float]] = {}
+        for o in objs:  # every variant on one object before the next: the machine's drift reaches them alike
+            for app in ("dcf", "deep"):
+                for v, (variant, params, model_params) in runs_of.items():
                     t0 = time.perf_counter()
-                    r = track_object(seq, o, variant, app, 0, params=params)
-                    t += time.perf_counter() - t0
-                    n += len(r["frames"])
-                rates.setdefault((app, v), []).append((n, t))
+                    r = track_object(seq, o, variant, app, 0, params=params, model_params=model_params)
+                    nt = steps.setdefault((app, v), [0, 0.0])
+                    nt[0] += len(r["frames"])
+                    nt[1] += time.perf_counter() - t0
+        for k, (n, t) in steps.items():
+            rates.setdefault(k, []).append((n, t))
     for (app, v), runs in rates.items():
         n, t = sorted(runs, key=lambda r: r[1])[len(runs) // 2]
         out[f"{app}_{v}_steps_per_s"] = round(n / t, 1)

@@ -45,6 +45,11 @@ def test_depth_for_every_registered_frame_and_exact_ground(tiny_build):
         assert np.all(z[cells] < ground_depth(K, R, t, uv[cells], dm.ground) + 1e-3)
     # outside the image: unknown
     assert np.isnan(dm.at(f, np.array([[-5.0, 10.0], [W * s + 3.0, 10.0]]))).all()
+    # the structure's depth alone (occlusion tests): the same where structure is seen, +inf on the ground
+    zs = dm.structure_at(f, uv)
+    np.testing.assert_array_equal(zs[cells], z[cells])
+    assert np.isposinf(zs[~cells & np.isfinite(z)]).all()
+    assert np.isnan(dm.structure_at(f, np.array([[-5.0, 10.0]]))).all()
 
 
 def _cap(centre, n, seed=0):

@@ -53,6 +53,20 @@ def test_results_table_written(tiny_build, tmp_path):
     assert 0 <= r["f_final"] <= 1 and r["objects"] >= 1
 
 
+def test_a_deterministic_variant_is_tracked_once_and_its_runs_copied(tiny_build):
+    seq = Sequence(tiny_build.manifest, tiny_build.layout.root)
+    tid = seq.objects()[0]
+    a, b = (track_object(seq, tid, "original", "dcf", s) for s in (0, 1))
+    assert np.array_equal(a["pred"], b["pred"]) and np.array_equal(a["conf"], b["conf"])  # the seed changes nothing
+    table = run_all(["tiny"], tiny_build.layout.root, RunConfig(runs=3, workers=1, variants=("original",)))
+    objs = {r["object"] for r in table["per_object"]}
+    assert objs
+    for o in objs:
+        rows = [r for r in table["per_object"] if r["object"] == o]
+        assert len(rows) == 3 and len({r["seed"] for r in rows}) == 3 and len({r["f_max"] for r in rows}) == 1
+    assert table["results"]["tiny"]["original"]["dcf"]["runs"] == 3
+
+
 def test_tracker_starts_where_the_whole_object_is_in_view():
     import numpy as np
 
@@ -126,3 +140,27 @@ def test_the_depth_mask_reads_as_the_thresholded_grid():
     m = DCF(DCFParams())
     for c, side in (((150.0, 100.0), 60.0), ((20.0, 30.0), 90.0)):
         assert np.array_equal(m._usable(lazy, img, np.array(c), side), m._usable(dense, img, np.array(c), side))
+    # the mask's search area resampled from its crop: the whole mask resampled there
+    for c, side in (((150.0, 100.0), 60.0), ((20.0, 30.0), 90.0), ((290.0, 190.0), 50.0), ((-40.0, 100.0), 40.0)):
+        whole = m._patch(dense, np.array(c), side, dense.shape[1] / img.shape[1])
+        np.testing.assert_allclose(m._mask_patch(lazy, img, np.array(c), side), whole, atol=1e-4)
+
+
+def test_the_search_sample_shifted_is_the_search_features_moved_to_the_estimate():
+    rng = np.random.default_rng(4)
+    img = (rng.random((200, 300, 3)) * 255).astype(np.uint8)
+    img = np.ascontiguousarray(np.repeat(np.repeat(img[::4, ::4], 4, 0), 4, 1)[:200, :300])
+    m = DCF(DCFParams())
+    m.init(img, (100, 80, 30, 20))
+    sm = m.score(img, np.array([115.0, 90.0]), np.array([30.0, 20.0]), scales=(1.0,))
+    spatial = np.fft.irfft2(sm.sample, s=(m.n, m.n))
+    d = np.array([3, -2])  # cells (x, y): the estimate 3 cells right of and 2 above the map's centre
+    moved = m._shifted(sm, sm.centre + d * sm.cell_px, sm.cell_px * m.n)
+    assert np.allclose(np.fft.irfft2(moved, s=(m.n, m.n)), np.roll(spatial, (-d[1], -d[0]), axis=(1, 2)), atol=1e-4)
+    # out of reach (a quarter of the side away, or another scale): the model extracts a patch instead
+    assert m._shifted(sm, sm.centre + np.array([0.3 * m.n * sm.cell_px, 0]), sm.cell_px * m.n) is None
+    assert m._shifted(sm, sm.centre, 1.1 * sm.cell_px * m.n) is None
+    # learning from the shifted sample keeps the filter on the target
+    m.update(img, np.array([115.0, 90.0]), np.array([30.0, 20.0]), 1.0, search=sm)
+    c = m.score(img).box[:2] + m.score(img).box[2:] / 2
+    assert np.allclose(c, [115, 90], atol=1.5)
