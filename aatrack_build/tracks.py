@@ -27,7 +27,7 @@ from aatrack_core import manifest as mf
 from aatrack_core import schema
 from aatrack_core.depth import DepthMaps
 from aatrack_core.fsutil import atomic_write_text
-from aatrack_core.geometry import cuboid_corners, intrinsics_matrix, project, qvec_to_rotmat
+from aatrack_core.geometry import intrinsics_matrix, project, qvec_to_rotmat
 from aatrack_core.ground import FLAT, Ground
 from aatrack_core.layout import Layout
 from aatrack_core.ui import info, progress
@@ -274,11 +274,9 @@ class Cameras:
 
     def box_of(self, f: int, xy: np.ndarray, yaw: float, dims) -> tuple[np.ndarray, float]:
         """Projected box (x, y, w, h) of a cuboid on the ground and the z-depth of its centre."""
-        z0 = float(self.ground.height(np.asarray(xy, float)[None])[0])
-        corners = cuboid_corners(xy, yaw, dims)
-        if z0:
-            corners = corners + np.array([0.0, 0.0, z0])
+        corners = self.ground.cuboid(xy, yaw, dims)
         uv, _ = project(self.K[f], self.R[f], self.t[f], corners)
+        z0 = corners[0, 2]  # the base's height: the ground's under xy
         _, zc = project(self.K[f], self.R[f], self.t[f], np.array([[xy[0], xy[1], z0 + dims[2] / 2]]))
         lo, hi = uv.min(0), uv.max(0)
         return np.r_[lo, hi - lo], float(zc[0])

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from .geometry import pixel_to_plane
+from .geometry import cuboid_corners, pixel_to_plane
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,14 @@ class Ground:
         """3D points (N, 3) ``offset`` metres above the ground at xy."""
         xy = np.atleast_2d(np.asarray(xy, float))
         return np.column_stack([xy, self.height(xy) + offset])
+
+    def cuboid(self, xy, yaw: float, dims) -> np.ndarray:
+        """The 8 corners (8, 3) of a box of dims (length, width, height) standing on the ground at xy (its base at
+        the ground's height there), its length along yaw."""
+        corners = cuboid_corners(xy, yaw, dims)
+        if not self.flat:
+            corners[:, 2] += self.height(np.asarray(xy, float)[None])[0]
+        return corners
 
     def intersect(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, uv: np.ndarray, offset: float = 0.0,
                   tol_m: float = 1e-4, iterations: int = 30) -> tuple[np.ndarray, np.ndarray]:

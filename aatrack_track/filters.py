@@ -11,7 +11,7 @@ from enum import Enum
 
 import numpy as np
 
-from aatrack_core.geometry import cuboid_corners, project
+from aatrack_core.geometry import project
 from aatrack_core.vehicles import CLASS_DIMS
 
 from .appearance import ScoreMap
@@ -652,9 +652,7 @@ class PF3D:
                                                              "state": vis.value, "reasons": reasons}
 
     def _cuboid_box(self, f, xy, yaw):
-        corners = cuboid_corners(xy, yaw, self.dims)
-        if not self.seq.ground.flat:
-            corners[:, 2] += self.seq.ground.height(np.asarray(xy, float)[None])[0]
+        corners = self.seq.ground.cuboid(xy, yaw, self.dims)
         uv, z = project(self.seq.K[f], self.seq.R[f], self.seq.t[f], corners)
         if not (z > 0.5).all():
             return None

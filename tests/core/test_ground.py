@@ -100,3 +100,12 @@ def test_noisy_points_keep_to_the_plane():
     vague, _ = fit(P, 10.0, 1.5, 0.01, np.full(len(P), 1.0))
     centre = np.zeros((1, 2))
     assert sharp.height(centre)[0] > 0.6 and vague.height(centre)[0] < 0.5 * sharp.height(centre)[0]
+
+
+def test_a_cuboid_stands_on_the_ground_under_it():
+    g = _field()
+    xy, dims = np.array([37.0, -12.0]), (4.5, 1.8, 1.5)
+    c = g.cuboid(xy, 0.4, dims)
+    base = c[:, 2].min()
+    assert base == g.height(xy[None])[0] and np.allclose(c[:, 2].max() - base, dims[2])
+    assert np.allclose(c[:, :2].mean(0), xy) and np.array_equal(FLAT.cuboid(xy, 0.4, dims)[:, 2] + base, c[:, 2])
