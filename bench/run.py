@@ -68,7 +68,16 @@ def _baseline_renderer():
     mod = types.ModuleType("aatrack_build.synth._render_baseline")
     mod.__package__ = "aatrack_build.synth"
     exec(compile(src, f"{RENDER_BASELINE}:render.py", "exec"), mod.__dict__)
-    return mod.Renderer
+
+    class Baseline(mod.Renderer):
+        """The baseline on flat ground: today's vehicles carry the ground's height under them as a seventh
+        element, which it predates (0 on flat ground)."""
+
+        def vehicles_scene(self, cars):
+            assert all(len(c) < 7 or c[6] == 0 for c in cars), "the baseline renderer knows flat ground only"
+            return super().vehicles_scene([c[:6] for c in cars])
+
+    return Baseline
 
 
 @bench
