@@ -98,7 +98,13 @@ class Config:
     reads as parked ..."""
     moving_min_speed_ms: float = 1.0
     """... and in a quarter of its track it moves faster than this (parked cars are distractors). Both are
-    measured on the ground path smoothed over ``moving_smooth_s`` and speeds over ``moving_baseline_s`` ..."""
+    measured on the ground path smoothed over ``moving_smooth_s`` and speeds over ``moving_baseline_s`` ... A car
+    that waits at a junction for most of the time it is seen fails this clause (sweep_5602: two cars moving 4.2 and
+    2.8 m, moving recall 0.818). Switched off (0), the extent alone deciding, on the tracks stage of the same builds:
+    tune half (5000-5006) moving recall 5004 0.889 -> 0.944, IDF1 0.952 -> 0.973, the rest the same; held-out half
+    5007 recall 0.944 -> 1.0, but 5001 IDF1 0.908 -> 0.691 and moving precision 1.0 -> 0.933; seq0 precision 0.985 ->
+    0.957; a fifth sweep (5600-5603) 5602 recall 0.818 -> 1.0, IDF1 0.840 -> 0.943. It stays on: what it drops is not
+    only parked cars' drift, and a waiting car needs a mechanism that tells it from a parked one."""
     moving_smooth_s: float = 1.0
     """... a running median over this long: a box's edges jitter by a few percent of its size, so a position
     cast from one box errs by about a tenth of a metre at 15 px/m ..."""
