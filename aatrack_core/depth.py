@@ -64,8 +64,7 @@ class DepthMaps:
         per loaded frame, for the occlusion masks of every object tracked through it."""
         g = self._load(frame)
         if "structure_depth" not in g:
-            sd = np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32)
-            g["structure_depth"] = (sd, float(sd.min(initial=np.inf)))
+            g["structure_depth"] = structure_depth(g)
         return g["structure_depth"]
 
     def at(self, frame: int, uv: np.ndarray) -> np.ndarray:
@@ -93,6 +92,12 @@ class DepthMaps:
             out[ground] = ground_depth(g["K"], g["R"], g["t"], uv[ground], self.ground) if exact_ground else np.inf
         out[~(inside & g["valid"][ri, ci])] = np.nan
         return out
+
+
+def structure_depth(grid: dict) -> tuple[np.ndarray, float]:
+    """A depth grid's depth where structure is seen and +inf elsewhere (float32), and its smallest value."""
+    sd = np.where(grid["structure"] & grid["valid"], grid["depth"], np.inf).astype(np.float32)
+    return sd, float(sd.min(initial=np.inf))
 
 
 def ground_depth(K: np.ndarray, R: np.ndarray, t: np.ndarray, uv: np.ndarray, ground: Ground = FLAT) -> np.ndarray:

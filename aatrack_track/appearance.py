@@ -13,8 +13,8 @@ optional ``mask`` (an array over the image, or anything with its ``shape``
 that slices and converts like one, at the image's resolution or a coarser
 one, 1 where a pixel may be used, 0 where it may not): the 3d filter masks
 the structure that stands in front of the object, so an occluder is neither
-learnt nor matched. A model may declare the score-map peak it typically shows on its
-target (``params.typical_peak``); the particle filters' flat-score and
+learnt nor matched. A model may declare the score-map peak it typically shows
+on its target (``params.typical_peak``); the particle filters' flat-score and
 reappearance thresholds are fractions of it.
 """
 
@@ -68,8 +68,9 @@ class DCFParams:
     choice and untouched by it; two runs), pooled: dcf 0.541 / 0.553 / 0.639 -> 0.540 / 0.548 / 0.640, deep 0.539 /
     0.562 / 0.611 -> 0.536 / 0.558 / 0.614: the same within the runs' noise, at one extraction fewer. Moving the
     features by whole cells instead, the cells from beyond the search area weighted 0 and the window laid at the
-    estimate, lost more seeds of the synthetic car pulling away (``tests/track/test_occlusion_3d.py``; 3 of 10
-    against 2, and 1 extracting): left out."""
+    estimate, lost more seeds of the synthetic car pulling away (``tests/track/test_occlusion_3d.py``, its first ten
+    seeds; 3 against 2, and 1 extracting; measured once with code not kept): left out. The two bounds below were set
+    before any run, not tuned."""
     reuse_max_shift: float = 0.25
     """... the largest shift as a fraction of the search area's side (the Hann window fades the wrapped-round edge)."""
     reuse_max_side_change: float = 0.05

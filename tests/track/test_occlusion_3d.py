@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from aatrack_core.depth import structure_depth
 from aatrack_core.geometry import pixel_to_plane, project
 from aatrack_core.ground import FLAT
 from aatrack_track.appearance import DCF, DCFParams, DeepDCF
@@ -30,9 +31,7 @@ class _Depth:
         return np.where(d < 40.0, d, np.inf)
 
     def structure_depth(self, f):
-        g = self.grid(f)
-        sd = np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32)
-        return sd, float(sd.min())
+        return structure_depth(self.grid(f))
 
     def grid(self, f, stride=4):
         v, u = np.mgrid[0:H:stride, 0:W:stride] + stride / 2
@@ -196,8 +195,8 @@ def test_a_car_pulling_away_from_standstill_is_held():
     """At rest over the first two frames, then 6 px (0.4 m) a frame faster every frame: the first velocity is
     zero, so only particles started with other velocities keep up. Over 20 seeds, the median error over the last
     eight frames: with the spread 5.0 / 5.5 px and 6 / 7 seeds past half the target's size; without it 99.5 / 72.5 px
-    and 14 / 15 seeds (the model learning from extracted patches / from its shifted search features). Ten seeds
-    here."""
+    and 14 / 15 seeds (the model learning from extracted patches / from its shifted search features: ``range(20)``
+    below, with ``DCFParams(reuse_search=False)`` for the first). Ten seeds here."""
     path, u, sp = [], 40.0, 0.0
     for _ in range(20):
         path.append((u, 400.0))

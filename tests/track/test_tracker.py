@@ -162,5 +162,6 @@ def test_the_search_sample_shifted_is_the_search_features_moved_to_the_estimate(
     assert m._shifted(sm, sm.centre, 1.1 * sm.cell_px * m.n) is None
     # learning from the shifted sample keeps the filter on the target
     m.update(img, np.array([115.0, 90.0]), np.array([30.0, 20.0]), 1.0, search=sm)
-    c = m.score(img).box[:2] + m.score(img).box[2:] / 2
+    b = m.score(img).box
+    c = b[:2] + b[2:] / 2
     assert np.allclose(c, [115, 90], atol=1.5)
