@@ -278,6 +278,46 @@ def register_to_model(db: Path, rec: pycolmap.Reconstruction, names: list[str], 
     return out
 
 
+def focal_sigma(rec: pycolmap.Reconstruction, refine_extra: bool, max_images: int = 100) -> float | None:
+    """The focal length's standard deviation (pixels) that bundle adjustment's covariance gives for the model's
+    observations, the other camera parameters refined with it as ``refine_extra`` says: COLMAP's covariance for unit
+    pixel noise, scaled by the model's noise per image axis (its mean reprojection error over sqrt(pi/2), the mean of a
+    2D Gaussian's norm). It measures how well the images hold the focal length, not any systematic error. A model
+    of more than ``max_images`` images is measured on that many evenly spaced, and the figure divided by the square
+    root of their ratio (information grows with the frames): on seq0 (887 frames) all of them gave 0.0046 % of the
+    focal length in 261 s, 100 of them 0.0049 % in 10 s. None when the estimate fails."""
+    ids = sorted(iid for iid, im in rec.images.items() if im.has_pose)
+    use = ids if len(ids) <= max_images else [ids[k] for k in np.linspace(0, len(ids) - 1, max_images).round().astype(int)]
+    if len(use) < len(ids):  # a copy without the other images' observations (held fixed, they would add information)
+        rec = pycolmap.Reconstruction(rec)
+        keep = set(use)
+        for iid in ids:
+            if iid not in keep:
+                im = rec.image(iid)
+                for k, p in enumerate(im.points2D):
+                    if p.has_point3D():
+                        if rec.point3D(p.point3D_id).track.length() > 2:
+                            rec.delete_observation(iid, k)
+                        else:
+                            rec.delete_point3D(p.point3D_id)
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for iid in use:
+        cfg.add_image(iid)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    o = pycolmap.BundleAdjustmentOptions()
+    o.print_summary = False
+    o.refine_focal_length = True
+    o.refine_extra_params = refine_extra
+    o.refine_principal_point = False
+    ba = pycolmap.create_default_ceres_bundle_adjuster(o, cfg, rec)
+    cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, ba)
+    cam = rec.camera(next(iter(rec.cameras)))
+    C = cov.get_other_params_cov(cam.params) if cov is not None else None  # the block's free entries, focal first
+    if C is None or not np.isfinite(C[0, 0]) or C[0, 0] <= 0:
+        return None
+    return float(np.sqrt(C[0, 0] * len(use) / len(ids)) * rec.compute_mean_reprojection_error() / np.sqrt(np.pi / 2))
+
+
 def points(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
     ids = np.array(sorted(rec.points3D), dtype=np.int64)
     P = [rec.points3D[i] for i in ids]

@@ -46,8 +46,9 @@ class Config:
     """Let bundle adjustment refine the focal length from the field-of-view prior: a lens's nominal field of view
     is off by a few percent (the generator's variants by up to 3 %), and a focal length fixed at the wrong value
     bends the metric frame (3.5 % camera error of the altitude on a forward flight with a 3.2 % error). It is
-    weakly constrained on flat ground seen from straight above; ``sfm/report.json`` gives the prior and the
-    estimate ..."""
+    weakly constrained on flat ground seen from straight above; ``sfm/report.json`` gives the prior, the
+    estimate and its standard deviation from the adjustment's covariance (``focal_sigma_pct``: 0.005-0.11 % on
+    orbits, hovers and surveys of the sweep, 0.33-1.9 % on its forward passes) ..."""
     max_focal_change: float = 0.05
     """... and a refined focal length more than this fraction away from the prior is rejected (the model is
     mapped again with the prior fixed): a lens's stated field of view errs by a few percent, so a larger move is
@@ -126,7 +127,10 @@ class Config:
     of the frames and lands elsewhere (5001 -1.3 -> +3.5 % of the truth, 5103 +2.7 -> +5.6 %, 5106 -2.5 ->
     +2.0 %); a final bundle adjustment with every frame's inliers added did not bring it back (5002: -0.7 ->
     -4.9 %), nor did the GPS and altitude as pose priors (5001 +3.6 %, 5103 +6.1 %, 5106 -0.7 % with a +3.2 %
-    scale error)."""
+    scale error). Triangulating every frame's matches into the keyframe model and adjusting the whole brought the
+    focal length back (5001 -0.35 %, 5600 +1.19 %) but not the speed where it is needed (seq0: 717 s against 795 s
+    for every frame), and its low-parallax points spoilt two hovers' scale (5006 -0.6 -> +18.9 %): tried, not kept
+    (docs/measurements.md, "Keyframes in SfM")."""
     keyframes_min_registered: float = 0.98
     """... the check's bar on the registered fraction."""
     seed: int = 0
@@ -240,6 +244,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         raise StageError(f"sfm found no model for {m.name} ({len(names)} frames): too little overlap or texture; "
                          f"try a larger overlap, more features (max_features), or check the frames. COLMAP log: {log}")
     ps = {**colmap.poses(rec), **extra}
+    focal = float(next(iter(rec.cameras.values())).params[0])
+    refined = cfg.refine_focal and rejected is None
+    with colmap.log_to(log):
+        sigma = colmap.focal_sigma(rec, refined and cfg.refine_distortion) if refined else None
     reg = [n in ps for n in names]
     frac = float(np.mean(reg))
     err = float(rec.compute_mean_reprojection_error())
@@ -251,7 +259,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "camera": {"model": next(iter(rec.cameras.values())).model.name,
                    "params": list(map(float, next(iter(rec.cameras.values())).params))},
         "focal_prior_px": prior, "focal_prior_hfov_deg": hfov, "focal_prior_source": hfov_source,
-        "focal_change_pct": 100 * (float(next(iter(rec.cameras.values())).params[0]) / prior - 1),
+        "focal_change_pct": 100 * (focal / prior - 1),
+        "focal_sigma_pct": None if sigma is None else 100 * sigma / focal,
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
         "horizon_tilt_rms_deg": horizon_tilt(ps), "pose_priors": n_priors,

@@ -100,8 +100,10 @@ def collect(root: Path, seed_list: list[int]) -> dict:
                "focal_error_pct": round(100 * d["focal_error"], 2), "built": qp.exists(), "figures": {}, "misses": []}
         sfm, cam = root / name / "sfm" / "report.json", root / name / "truth" / "camera.json"
         if sfm.exists() and cam.exists():
-            f_est = json.loads(sfm.read_text())["camera"]["params"][0]
-            row["focal_est_error_pct"] = round(100 * (f_est / json.loads(cam.read_text())["fx"] - 1), 2)
+            sr = json.loads(sfm.read_text())
+            row["focal_est_error_pct"] = round(100 * (sr["camera"]["params"][0] / json.loads(cam.read_text())["fx"] - 1), 2)
+            if sr.get("focal_sigma_pct") is not None:
+                row["focal_sigma_pct"] = round(sr["focal_sigma_pct"], 3)
         gp = root / name / "ground_plane.json"
         if gp.exists():
             row["ground_relief_m"] = json.loads(gp.read_text()).get("ground_relief_m")
@@ -162,6 +164,10 @@ def _relief(r) -> str:
     return "—" if not r else f"{r[0]:+.2f} / {r[1]:+.2f}"
 
 
+def _pm(sigma) -> str:
+    return "" if sigma is None else f" ± {sigma:.2g}"
+
+
 def _fmt(v) -> str:
     if v is None:
         return "—"
@@ -175,7 +181,8 @@ def write_report(rep: dict, out: Path) -> list[Path]:
     lines = ["# Sweep of randomized variants", "",
              "Every truth check of `aatrack check` per variant (bar in the header, ≥ or ≤), the median and the worst; "
              "hfov is the nominal field of view the builder is given, err the rendered camera's focal error, focal est. "
-             "err the error of the SfM's focal length against the rendered one, relief the local ground's heights "
+             "err the error of the SfM's focal length against the rendered one (± the standard deviation the bundle "
+             "adjustment's covariance gives it: how well the images hold it), relief the local ground's heights "
              "above its plane (5th and 95th percentile); "
              "thresholds are chosen on the tune half (even seeds) and reported on the held-out half (odd seeds) too.", ""]
     head = "| variant | half | scene | flight | alt m | pitch | hfov (err %) | focal est. err % | relief m | " + " | ".join(
@@ -188,7 +195,7 @@ def write_report(rep: dict, out: Path) -> list[Path]:
             miss = s in r["misses"]
             cells.append(("**" + _fmt(v) + "**") if miss else _fmt(v))
         lines.append(f"| {r['name']} | {r['half']} | {r['scene']} | {r['flight']} | {r['altitude_m']} | {r['pitch_deg']} | "
-                     f"{r['hfov_deg']} ({r['focal_error_pct']:+}) | {_fmt(r.get('focal_est_error_pct'))} | "
+                     f"{r['hfov_deg']} ({r['focal_error_pct']:+}) | {_fmt(r.get('focal_est_error_pct'))}{_pm(r.get('focal_sigma_pct'))} | "
                      f"{_relief(r.get('ground_relief_m'))} | " + (" | ".join(cells) if r["built"] else
                                                                         f"build failed: {r.get('error', '')}") + " |")
     for part in ("all", "tune", "held-out"):

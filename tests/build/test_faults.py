@@ -169,6 +169,24 @@ def test_a_refined_focal_length_is_bounded_by_what_states_the_prior(tiny_build, 
     default = sfm({"default_hfov_deg": 70.0})
     assert default["focal_prior_source"] == "default" and default["focal_refinement_rejected_pct"] is None
     assert abs(default["camera"]["params"][0] / truth - 1) < 0.02
+    assert stated["focal_sigma_pct"] is None  # fixed at the prior: nothing estimated
+    assert 0 < default["focal_sigma_pct"] < 1.0, default["focal_sigma_pct"]
+
+
+def test_the_focal_length_s_sigma_from_a_subset_of_frames_matches_all_of_them(tiny_build):
+    """``colmap.focal_sigma`` measures a long model on evenly spaced frames (the others' observations taken out)
+    and scales by the square root of the frame ratio; on tiny's 40 frames, 10 and 20 of them give the figure of all
+    40 to within 30 % (measured: 0.342 and 0.342 against 0.338 px). Held fixed, the other frames' observations would
+    add information and shrink it (on seq0 eightfold): the subset must not keep them."""
+    from aatrack_build import colmap
+
+    rec = colmap.read_model(tiny_build.layout.sfm / "model")
+    full = colmap.focal_sigma(rec, False, max_images=1000)
+    part = {m: colmap.focal_sigma(rec, False, max_images=m) for m in (10, 20)}
+    print(f"focal sigma: all {full:.4f} px, {part}")
+    assert full > 0 and rec.num_reg_images() == 40
+    for m, v in part.items():
+        assert abs(v / full - 1) < 0.3, (m, v, full)
 
 
 def test_pose_priors_put_the_model_in_the_flight_log_s_metres(tiny_build, tmp_path):
