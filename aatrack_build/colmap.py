@@ -146,6 +146,9 @@ class MapOptions:
     ignore_redundant_points: bool = False
     init_min_tri_angle_deg: float = 16.0
     global_ba_function_tolerance: float = 0.0
+    local_ba_refinements: int = 2
+    local_ba_iterations: int = -1
+    """-1: the solver's default."""
     image_names: tuple[str, ...] = ()
     """Map only these images (all when empty)."""
     defaults: bool = False
@@ -166,6 +169,8 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
         o.ba_global_max_num_iterations = opt.global_ba_iterations
         o.ba_global_max_refinements = opt.global_ba_refinements
         o.ba_global_function_tolerance = opt.global_ba_function_tolerance
+        o.ba_local_max_refinements = opt.local_ba_refinements
+        o.ba_local_max_num_iterations = opt.local_ba_iterations
         o.mapper.ba_global_ignore_redundant_points3D = opt.ignore_redundant_points
         o.mapper.init_min_tri_angle = opt.init_min_tri_angle_deg
         o.mapper.num_threads = opt.threads

@@ -106,6 +106,17 @@ class Config:
     with one refinement cut mapping from 1.18 to 0.48 s/frame at 0.20 % instead of 0.19 % camera error."""
     global_ba_refinements: int = 1
     """Retriangulate-and-adjust rounds of each global bundle adjustment (COLMAP default 5)."""
+    local_ba_refinements: int = 2
+    """Adjust-complete-merge rounds of each local bundle adjustment (COLMAP's default, kept). One round mapped seq0's
+    first 300 frames 1.42x faster at the same camera error (0.0303 against 0.0300 % of the path) and the sweep's
+    200-frame variants 1.1-1.6x faster, but where the images hold the focal length weakly it landed elsewhere
+    (5002 -0.92 -> -5.00 %, 5600 +1.10 -> +1.90 %, 5007 +2.63 -> +3.01 %; 5602 +1.49 -> -0.12 %) and 5003's camera
+    error rose 0.277 -> 0.337 % (mapping only, on the builds' cached matches, one run each; docs/measurements.md).
+    """
+    local_ba_iterations: int = -1
+    """Iterations of each local bundle adjustment (-1: the solver's default, kept). 10 left the sweep's focal
+    lengths alone but raised 5004's camera error 0.386 -> 0.539 %, past the 0.5 % bar; with one round as well it
+    raised 5003's to 0.506 %."""
     ignore_redundant_points: bool = True
     """Leave redundant 3D points out of global bundle adjustment (much faster on long sequences)."""
     mask_vehicles: bool = True
@@ -434,16 +445,25 @@ def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, subset: list[str], 
     remove(maps)
     bar = iter(progress(range(len(subset)), "sfm: mapping keyframes" if len(subset) < n_all else "sfm: registering frames"))
     next(bar, None)
-    models = colmap.incremental_map(db, image_dir, maps, colmap.MapOptions(
-        image_names=tuple(subset) if len(subset) < n_all else (),
-        threads=cfg.map_threads, refine_focal=refine_focal, refine_extra=refine_focal and cfg.refine_distortion,
-        prior_position=cfg.pose_priors, seed=cfg.seed, global_ba_ratio=cfg.global_ba_ratio,
-        init_min_tri_angle_deg=cfg.init_min_tri_angle_deg, global_ba_function_tolerance=cfg.global_ba_function_tolerance,
-        global_ba_iterations=cfg.global_ba_iterations, global_ba_refinements=cfg.global_ba_refinements,
-        ignore_redundant_points=cfg.ignore_redundant_points), on_image=lambda: next(bar, None))
+    models = colmap.incremental_map(db, image_dir, maps, map_options(cfg, refine_focal,
+                                                                    tuple(subset) if len(subset) < n_all else ()),
+                                    on_image=lambda: next(bar, None))
     for _ in bar:
         pass
     return models
+
+
+def map_options(cfg: Config, refine_focal: bool, image_names: tuple[str, ...] = ()):
+    """The incremental mapper's options for these settings (``image_names``: map only these)."""
+    from . import colmap
+
+    return colmap.MapOptions(
+        image_names=image_names, threads=cfg.map_threads, refine_focal=refine_focal,
+        refine_extra=refine_focal and cfg.refine_distortion, prior_position=cfg.pose_priors, seed=cfg.seed,
+        global_ba_ratio=cfg.global_ba_ratio, init_min_tri_angle_deg=cfg.init_min_tri_angle_deg,
+        global_ba_function_tolerance=cfg.global_ba_function_tolerance, global_ba_iterations=cfg.global_ba_iterations,
+        global_ba_refinements=cfg.global_ba_refinements, ignore_redundant_points=cfg.ignore_redundant_points,
+        local_ba_refinements=cfg.local_ba_refinements, local_ba_iterations=cfg.local_ba_iterations)
 
 
 def _prior_positions(frames: dict) -> dict[str, np.ndarray]:

@@ -156,12 +156,7 @@ def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres) -> dict:
             colmap.match_exhaustive(db, 2)
         t["match"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        opt = colmap.MapOptions(threads=cfg.map_threads, global_ba_ratio=cfg.global_ba_ratio,
-                                global_ba_iterations=cfg.global_ba_iterations, init_min_tri_angle_deg=cfg.init_min_tri_angle_deg,
-                                global_ba_function_tolerance=cfg.global_ba_function_tolerance,
-                                global_ba_refinements=cfg.global_ba_refinements,
-                                ignore_redundant_points=cfg.ignore_redundant_points) \
-            if ours else colmap.MapOptions(threads=2, defaults=True)
+        opt = sfm.map_options(cfg, cfg.refine_focal) if ours else colmap.MapOptions(threads=2, defaults=True)
         rec, _ = colmap.largest(colmap.incremental_map(db, image_dir, work / "maps", opt))
         t["map"] = time.perf_counter() - t0
     centres = {n: v["centre"] for n, v in (colmap.poses(rec) if rec else {}).items()}
