@@ -104,7 +104,10 @@ class Config:
     tune half (5000-5006) moving recall 5004 0.889 -> 0.944, IDF1 0.952 -> 0.973, the rest the same; held-out half
     5007 recall 0.944 -> 1.0, but 5001 IDF1 0.908 -> 0.691 and moving precision 1.0 -> 0.933; seq0 precision 0.985 ->
     0.957; a fifth sweep (5600-5603) 5602 recall 0.818 -> 1.0, IDF1 0.840 -> 0.943. It stays on: what it drops is not
-    only parked cars' drift, and a waiting car needs a mechanism that tells it from a parked one."""
+    only parked cars' drift, and a waiting car needs a mechanism that tells it from a parked one. Nor does 2 s in
+    all above this speed, as an alternative to the quarter: 5602's two waiting cars creep (1.4 and 0.6 s above
+    1 m/s, at most 2.6 and 1.5 m/s), and on the first sweep it changes 5001 alone, recall 0.846 -> 0.923 but IDF1
+    0.908 -> 0.826 and occlusion F1 0.875 -> 0.838 (tracks stage rerun on the same builds, code not kept)."""
     moving_smooth_s: float = 1.0
     """... a running median over this long: a box's edges jitter by a few percent of its size, so a position
     cast from one box errs by about a tenth of a metre at 15 px/m ..."""
