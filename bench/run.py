@@ -128,7 +128,19 @@ def synth_render() -> dict:
     return out
 
 
-def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres) -> dict:
+def _stage_masks(layout, names, width: int, height: int, folder: Path) -> Path | None:
+    """The vehicle masks the sfm stage extracts with (its detection boxes, dilated), for these frames; None when the
+    stage masks nothing."""
+    from aatrack_build import sfm, vehicle_mask
+
+    if not sfm.Config().mask_vehicles:
+        return None
+    boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names), vehicle_mask.Margin(), width, height)
+    vehicle_mask.write_masks(folder, names, boxes, width, height)  # names: the sequence's first frames, in order
+    return folder
+
+
+def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres, masks: Path | None = None) -> dict:
     import numpy as np
 
     from aatrack_build import colmap, sfm
@@ -144,7 +156,8 @@ def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres) -> dict:
         if ours:
             params = sfm.camera_params(cfg, w, h)
             colmap.import_images(db, image_dir, names, cfg.camera_model, params)
-            colmap.extract(db, image_dir, names, cfg.camera_model, params, cfg.max_features, cfg.threads, cfg.first_octave)
+            colmap.extract(db, image_dir, names, cfg.camera_model, params, cfg.max_features, cfg.threads, cfg.first_octave,
+                           mask_dir=masks)
         else:  # COLMAP's defaults: SIMPLE_RADIAL, focal guessed from the image size, first octave -1
             colmap.import_images(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0])
             colmap.extract(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0], 8192, 2, -1)
@@ -187,7 +200,11 @@ def sfm_vs_exhaustive() -> dict:
     with tempfile.TemporaryDirectory() as d:
         (Path(d) / "a").mkdir()
         (Path(d) / "b").mkdir()
-        out["ours"] = _sfm_once(names, p.layout.images, Path(d) / "a", True, truth)
+        import cv2
+
+        h, w = cv2.imread(str(p.layout.images / names[0])).shape[:2]
+        out["ours"] = _sfm_once(names, p.layout.images, Path(d) / "a", True, truth,
+                                _stage_masks(p.layout, names, w, h, Path(d) / "masks"))
         out["colmap_defaults_exhaustive"] = _sfm_once(names, p.layout.images, Path(d) / "b", False, truth)
     out["time_ratio"] = round(out["colmap_defaults_exhaustive"]["total_s"] / out["ours"]["total_s"], 2)
     return out
@@ -214,7 +231,8 @@ KEYFRAME_STEP = 4
 def sfm_mapping() -> dict:
     """Mapping every frame (``keyframe_step = 1``, the default) against keyframes ``KEYFRAME_STEP`` apart and the
     rest registered by absolute pose, side by side on the same features and matches of
-    the first BENCH_MAP_FRAMES (default 300) frames of seq0 and of the first sweep variant (sweep_5000, all 200):
+    the first BENCH_MAP_FRAMES (default 300) frames of seq0 and of the first sweep variant (sweep_5000, all 200; its
+    manifest is written with ``aatrack sweep``'s defaults and the variant generated when the build has none):
     seconds per frame, registered fraction, camera error against the truth; ``map_speedup`` is the ratio of the
     seconds per frame, the worse of the two sequences. COLMAP's defaults with exhaustive matching are timed by
     ``sfm_vs_exhaustive`` (on fewer frames: exhaustive matching of 300 would take hours here)."""
@@ -230,7 +248,11 @@ def sfm_mapping() -> dict:
     n_max = int(__import__("os").environ.get("BENCH_MAP_FRAMES", "300"))
     root = Path(__file__).resolve().parent.parent / "build"
     out = {}
+    from aatrack_build import sweep
+
     for seq in ("seq0", "sweep_5000"):
+        if seq != "seq0" and not (root / "sweep" / "manifests" / f"{seq}.toml").exists():
+            sweep.write_manifests(root / "sweep" / "manifests", [5000], 200, 640, 360)  # `aatrack sweep`'s defaults
         man = mf.load(seq) if seq == "seq0" else mf.load(str(root / "sweep" / "manifests" / f"{seq}.toml"))
         p = Pipeline(man, root)
         p.run(until="ingest")
@@ -247,7 +269,7 @@ def sfm_mapping() -> dict:
             t0 = time.perf_counter()
             colmap.import_images(db, p.layout.images, names, cfg.camera_model, params)
             colmap.extract(db, p.layout.images, names, cfg.camera_model, params, cfg.max_features, cfg.threads,
-                           cfg.first_octave)
+                           cfg.first_octave, mask_dir=_stage_masks(p.layout, names, W, H, Path(d) / "masks"))
             row["extract_s_per_frame"] = round((time.perf_counter() - t0) / len(names), 4)
             t0 = time.perf_counter()
             colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
