@@ -255,7 +255,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         raise StageError(f"sfm found no model for {m.name} ({len(names)} frames): too little overlap or texture; "
                          f"try a larger overlap, more features (max_features), or check the frames. COLMAP log: {log}")
     ps = {**colmap.poses(rec), **extra}
-    focal = float(next(iter(rec.cameras.values())).params[0])
+    cam = next(iter(rec.cameras.values()))
+    focal = float(cam.params[0])
     refined = cfg.refine_focal and rejected is None
     with colmap.log_to(log):
         sigma = colmap.focal_sigma(rec, refined and cfg.refine_distortion) if refined else None
@@ -267,8 +268,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "unregistered_frames": [i for i, r in enumerate(reg) if not r], "other_models": others,
         "points": int(rec.num_points3D()), "mean_reproj_error_px": err,
         "mean_track_length": float(rec.compute_mean_track_length()),
-        "camera": {"model": next(iter(rec.cameras.values())).model.name,
-                   "params": list(map(float, next(iter(rec.cameras.values())).params))},
+        "camera": {"model": cam.model.name, "params": list(map(float, cam.params))},
         "focal_prior_px": prior, "focal_prior_hfov_deg": hfov, "focal_prior_source": hfov_source,
         "focal_change_pct": 100 * (focal / prior - 1),
         "focal_sigma_pct": None if sigma is None else 100 * sigma / focal,
@@ -327,6 +327,15 @@ CACHE_KEEP = 2
 of one option without extracting again; a database of seq0 (887 frames) takes about 200 MB."""
 
 
+def write_masks(layout: Layout, names: list[str], width: int, height: int, folder: Path) -> float:
+    """The masks the stage extracts with, one per frame of ``names`` (the sequence's first frames, in order): the
+    detection boxes dilated by ``vehicle_mask.Margin``. Returns the mean masked fraction."""
+    from . import vehicle_mask
+
+    boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names), vehicle_mask.Margin(), width, height)
+    return vehicle_mask.write_masks(folder, names, boxes, width, height)
+
+
 def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: list[str], W: int, H: int,
                           work: Path, log: Path) -> tuple[Path, dict]:
     """The matched database for these frames and settings, from the stage's cache when one was made before.
@@ -360,8 +369,7 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
             extra = {}
             if cfg.mask_vehicles:
                 masks = work / "masks"
-                boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names), vehicle_mask.Margin(), W, H)
-                extra["masked_fraction"] = vehicle_mask.write_masks(masks, names, boxes, W, H)
+                extra["masked_fraction"] = write_masks(layout, names, W, H, masks)
             colmap.import_images(tmp, image_dir, names, cfg.camera_model, params)
             chunk = 25
             for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):

@@ -131,12 +131,11 @@ def synth_render() -> dict:
 def _stage_masks(layout, names, width: int, height: int, folder: Path) -> Path | None:
     """The vehicle masks the sfm stage extracts with (its detection boxes, dilated), for these frames; None when the
     stage masks nothing."""
-    from aatrack_build import sfm, vehicle_mask
+    from aatrack_build import sfm
 
     if not sfm.Config().mask_vehicles:
         return None
-    boxes = vehicle_mask.boxes_by_frame(layout.detections, len(names), vehicle_mask.Margin(), width, height)
-    vehicle_mask.write_masks(folder, names, boxes, width, height)  # names: the sequence's first frames, in order
+    sfm.write_masks(layout, names, width, height, folder)
     return folder
 
 

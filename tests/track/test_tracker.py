@@ -11,10 +11,14 @@ from aatrack_track.run import RunConfig, run_all, track_object
 from aatrack_track.sequence import Sequence
 
 
+def _blocky(seed: int) -> np.ndarray:
+    """A 300x200 image of random 4-pixel blocks: texture a correlation filter can follow."""
+    img = (np.random.default_rng(seed).random((200, 300, 3)) * 255).astype(np.uint8)
+    return np.ascontiguousarray(np.repeat(np.repeat(img[::4, ::4], 4, 0), 4, 1)[:200, :300])
+
+
 def test_dcf_follows_a_shifted_patch():
-    rng = np.random.default_rng(0)
-    img = (rng.random((200, 300, 3)) * 255).astype(np.uint8)
-    img = np.ascontiguousarray(np.repeat(np.repeat(img[::4, ::4], 4, 0), 4, 1)[:200, :300])
+    img = _blocky(0)
     m = DCF(DCFParams())
     m.init(img, (100, 80, 30, 20))
     shifted = np.roll(img, (6, -9), axis=(0, 1))
@@ -147,9 +151,7 @@ def test_the_depth_mask_reads_as_the_thresholded_grid():
 
 
 def test_the_search_sample_shifted_is_the_search_features_moved_to_the_estimate():
-    rng = np.random.default_rng(4)
-    img = (rng.random((200, 300, 3)) * 255).astype(np.uint8)
-    img = np.ascontiguousarray(np.repeat(np.repeat(img[::4, ::4], 4, 0), 4, 1)[:200, :300])
+    img = _blocky(4)
     m = DCF(DCFParams())
     m.init(img, (100, 80, 30, 20))
     sm = m.score(img, np.array([115.0, 90.0]), np.array([30.0, 20.0]), scales=(1.0,))
