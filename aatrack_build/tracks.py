@@ -43,12 +43,25 @@ class Config:
     """Extra gate radius per frame a track has been hidden."""
     velocity_smoothing: float = 0.5
     """Weight of the newest velocity measurement (exponential smoothing)."""
-    stitch_max_frames: int = 30
-    """Tracklets are stitched across hidden stretches up to this long (6 s at 5 fps) ..."""
+    stitch_max_s: float = 6.0
+    """Tracklets are stitched across hidden stretches up to this long (seconds of the object's motion, so the
+    same at any frame rate) ... 15 s was measured (the tracks stage of the sweeps' builds rerun): on the tune half
+    5004 IDF1 0.952 -> 0.964 and occlusion F1 0.825 -> 0.899, 5006 moving recall 0.889 -> 1.0 (cars in a hover's
+    parking lot hidden under trees for 10-14 s); held out, 5007 recall 0.944 -> 1.0, but 5005 IDF1 0.842 -> 0.779
+    and seq0 occlusion F1 0.897 -> 0.842, moving recall 0.970 -> 0.955: over a longer gap the straight chord the
+    veto and the speed test assume is no longer the path (wrong joins on seq0's roundabout after 7 and 13 s)."""
     stitch_speed_slack_ms: float = 3.0
-    """... when the speed needed to bridge the gap is within this of the tracklets' own speeds ..."""
+    """... when the speed needed to bridge the gap is at most this above the faster of the tracklets' own speeds
+    at the joined ends ...
+    A vehicle whose speed changes monotonically over the gap averages a speed between its speeds at the two
+    ends, so the test is against that interval, widened by this and ``stitch_speed_drop_ms`` for the end speeds'
+    error (a two-detection tracklet's speed errs by 2 m/s). Against the ends' mean speed instead, which it replaced,
+    a car seen at 7 m/s then for two frames at an apparent 2 m/s could not be joined 8 frames on at 7.7 m/s. With
+    the interval (the tracks stage of the sweeps' builds rerun): held-out 5005 moving recall 0.833 -> 1.0, precision
+    0.833 -> 0.857, IDF1 0.842 -> 0.885, 5007 occlusion F1 0.875 -> 0.884, seq0 IDF1 0.966 -> 0.978; no other figure
+    of the twelve variants, seq0 or seq1 moves by more than 0.003."""
     stitch_speed_drop_ms: float = 4.0
-    """... or below them by at most this (a chord around the ring is shorter than the path; vehicles slow down) ..."""
+    """... or below the slower of them by at most this (a chord around the ring is shorter than the path) ..."""
     stitch_max_turn_deg: float = 90.0
     """... the chord across the gap within this angle of each tracklet's heading (a car on a 10 m roundabout
     turns 170 degrees in 6 s at 5 m/s: its chord lies 85 degrees off either heading). Set from that, not from
@@ -107,7 +120,13 @@ class Config:
     only parked cars' drift, and a waiting car needs a mechanism that tells it from a parked one. Nor does 2 s in
     all above this speed, as an alternative to the quarter: 5602's two waiting cars creep (1.4 and 0.6 s above
     1 m/s, at most 2.6 and 1.5 m/s), and on the first sweep it changes 5001 alone, recall 0.846 -> 0.923 but IDF1
-    0.908 -> 0.826 and occlusion F1 0.875 -> 0.838 (tracks stage rerun on the same builds, code not kept)."""
+    0.908 -> 0.826 and occlusion F1 0.875 -> 0.838 (tracks stage rerun on the same builds, code not kept). Nor does
+    switching it off while tracklets at rest (net speed under ``stitch_heading_min_speed_ms``) are never stitched,
+    which keeps parked cars out of moving tracks (5001's three mixed chains): moving precision held everywhere and
+    recall rose (5602 0.818 -> 1.0, 5004 0.889 -> 0.944, 5007 0.944 -> 1.0, 5001 0.846 -> 0.923), but a car's stops
+    were no longer joined to its motion: IDF1 5004 0.952 -> 0.945, 5007 0.954 -> 0.944, seq0 0.966 -> 0.949, seq1
+    0.977 -> 0.962, occlusion F1 5004 0.825 -> 0.787, 5001 0.875 -> 0.833, and seq0's moving precision 0.985 -> 0.958
+    (with the interval speed test of ``stitch_speed_slack_ms``, against the figures before it; code not kept)."""
     moving_smooth_s: float = 1.0
     """... a running median over this long: a box's edges jitter by a few percent of its size, so a position
     cast from one box errs by about a tenth of a metre at 15 px/m ..."""
@@ -457,17 +476,18 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
     for a, A in enumerate(info_):
         for b, B in enumerate(info_):
             dt = B["f0"] - A["f1"]
-            if a == b or dt <= 1 or dt > cfg.stitch_max_frames or A["cls"] != B["cls"]:
+            if a == b or dt <= 1 or dt > cfg.stitch_max_s * fps or A["cls"] != B["cls"]:
                 continue
             need = np.linalg.norm(B["p0"] - A["p1"]) / dt * fps
-            dv_signed = need - 0.5 * (A["v1"] + B["v0"])
+            lo, hi = sorted((A["v1"], B["v0"]))
+            dv_signed = need - float(np.clip(need, lo, hi))  # how far outside the ends' speeds
             dv = abs(dv_signed)
             dc = float(np.linalg.norm(A["c"] - B["c"]))
             if not _forward(B["p0"] - A["p1"], A["d1"], A["v1"], cfg) or not _forward(B["p0"] - A["p1"], B["d0"], B["v0"], cfg):
                 continue
             if -cfg.stitch_speed_drop_ms <= dv_signed <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour and (
                     plausible is None or plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"]))):
-                cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + dt / cfg.stitch_max_frames, a, b))
+                cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + dt / (cfg.stitch_max_s * fps), a, b))
     nxt, prv = {}, {}
     for _, a, b in sorted(cand):
         if a not in nxt and b not in prv:

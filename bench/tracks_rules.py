@@ -43,6 +43,7 @@ RULES = {  # rule -> the parameters that switch it off
 ALTERNATIVES = {  # settings tried in place of a default and not kept
     "occluded from 8 % hidden (default 10 %, the truth's line)": {"depth_min_fraction": 0.08},
     "occluded from 6 % hidden": {"depth_min_fraction": 0.06},
+    "stitched across gaps up to 15 s (default 6 s)": {"stitch_max_s": 15.0},
 }
 
 

@@ -144,3 +144,35 @@ def test_stitching_joins_a_car_that_drove_on_not_one_that_would_have_reversed():
     assert tracks.stitch([ga, gback], det, xy, colour, tracks.Config(stitch_max_turn_deg=180.0), fps) == [ga + gback]
     # a tracklet standing still has no heading to keep
     assert tracks._forward(np.array([-1.0, 0.0]), np.array([0.01, 0.0]), 0.05, cfg)
+
+
+def _stitch_two(cfg, fps, a, b):
+    """stitch() of two tracklets given as (time s, x m) lists: joined or not."""
+    rows = a + b
+    det = {"frame": [int(round(t * fps)) for t, _ in rows], "class_id": [1] * len(rows)}
+    xy = np.array([[x, 0.0] for _, x in rows])
+    ga, gb = list(range(len(a))), list(range(len(a), len(rows)))
+    return tracks.stitch([ga, gb], det, xy, np.zeros((len(rows), 3)), cfg, fps) == [ga + gb]
+
+
+def test_stitching_tests_the_gap_speed_against_both_ends_not_their_mean():
+    cfg = tracks.Config()
+    fps = 5.0
+    seen = [(k / fps, 7.0 * k / fps) for k in range(10)]  # 7 m/s, last seen at 1.8 s
+    # two frames 1.6 s on, 7.7 m/s needed across the gap, their own apparent speed 2 m/s (the boxes' jitter):
+    # against the mean end speed (4.5 m/s) the gap is 3.2 m/s too fast; between the end speeds it fits
+    x0 = 7.0 * 1.8 + 7.7 * 1.6
+    assert _stitch_two(cfg, fps, seen, [(3.4, x0), (3.6, x0 + 0.4)])
+    # a gap needing 11 m/s is more than the slack above the faster end: not the same car
+    x1 = 7.0 * 1.8 + 11.0 * 1.6
+    assert not _stitch_two(cfg, fps, seen, [(3.4, x1), (3.6, x1 + 0.4)])
+
+
+def test_the_stitching_gap_is_a_time_not_a_frame_count():
+    cfg = tracks.Config()
+    for fps in (5.0, 10.0, 25.0):
+        seen = [(k / fps, 5.0 * k / fps) for k in range(int(2 * fps))]  # 5 m/s for 2 s
+        for gap_s, joined in ((0.8 * cfg.stitch_max_s, True), (1.2 * cfg.stitch_max_s, False)):
+            t0 = seen[-1][0] + gap_s
+            back = [(t0 + k / fps, 5.0 * (t0 + k / fps)) for k in range(int(2 * fps))]
+            assert _stitch_two(cfg, fps, seen, back) == joined, (fps, gap_s)
