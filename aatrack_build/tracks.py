@@ -45,7 +45,8 @@ class Config:
     """Weight of the newest velocity measurement (exponential smoothing)."""
     stitch_max_s: float = 6.0
     """Tracklets are stitched across hidden stretches up to this long (seconds of the object's motion, so the
-    same at any frame rate) ... 15 s was measured (the tracks stage of the sweeps' builds rerun): on the tune half
+    same at any frame rate) ... 15 s was measured (the tracks stage of the sweeps' builds rerun, with the speed
+    test against the ends' mean that ``stitch_speed_slack_ms`` describes): on the tune half
     5004 IDF1 0.952 -> 0.964 and occlusion F1 0.825 -> 0.899, 5006 moving recall 0.889 -> 1.0 (cars in a hover's
     parking lot hidden under trees for 10-14 s); held out, 5007 recall 0.944 -> 1.0, but 5005 IDF1 0.842 -> 0.779
     and seq0 occlusion F1 0.897 -> 0.842, moving recall 0.970 -> 0.955: over a longer gap the straight chord the
