@@ -50,7 +50,9 @@ class Config:
     5004 IDF1 0.952 -> 0.964 and occlusion F1 0.825 -> 0.899, 5006 moving recall 0.889 -> 1.0 (cars in a hover's
     parking lot hidden under trees for 10-14 s); held out, 5007 recall 0.944 -> 1.0, but 5005 IDF1 0.842 -> 0.779
     and seq0 occlusion F1 0.897 -> 0.842, moving recall 0.970 -> 0.955: over a longer gap the straight chord the
-    veto and the speed test assume is no longer the path (wrong joins on seq0's roundabout after 7 and 13 s)."""
+    veto and the speed test assume is no longer the path (wrong joins on seq0's roundabout after 7 and 13 s).
+    With the interval test, 15 s against 6 s: 5004 and 5006 gain the same, but seq0 occlusion F1 0.896 -> 0.843,
+    5001 IDF1 0.908 -> 0.874, 5005 0.885 -> 0.821."""
     stitch_speed_slack_ms: float = 3.0
     """... when the speed needed to bridge the gap is at most this above the faster of the tracklets' own speeds
     at the joined ends ...
