@@ -39,8 +39,9 @@ class Config:
     """Box centres are cast onto a plane this high above the ground (a vehicle's middle)."""
     gate_m: float = 2.5
     """Largest distance between a track's predicted position and a detection in the next frame."""
-    gate_growth_m: float = 0.6
-    """Extra gate radius per frame a track has been hidden."""
+    gate_growth_ms: float = 3.0
+    """Extra gate radius per second a track has been hidden (0.6 m a frame at 5 fps): how far a vehicle's speed
+    may have changed the prediction, as a speed."""
     velocity_smoothing: float = 0.5
     """Weight of the newest velocity measurement (exponential smoothing)."""
     stitch_max_s: float = 6.0
@@ -80,17 +81,18 @@ class Config:
     stitch_max_unexplained_frac: float = 0.2
     """... and at most this fraction of the gap's frames (plus one) would have shown the object in plain view:
     well inside the image, big enough to detect and not behind structure in the depth map."""
-    link_max_gap_frames: int = 5
-    """Frame-to-frame linking bridges at most this many missing frames; longer gaps are left to stitching, which
-    checks that the object could have been hidden."""
+    link_max_gap_s: float = 1.0
+    """Frame-to-frame linking bridges missing detections for at most this long (5 frames at 5 fps); longer gaps are
+    left to stitching, which checks that the object could have been hidden."""
     link_max_colour: float = 20.0
     """Frame-to-frame linking also needs the box's mean colour (CIELAB) within this of the track's running mean.
     Measured on seq0: consecutive boxes of one object differ by 1.2 (median) and 14 (99th percentile), boxes of
     two objects in the same or next frame by 40 (median); with this gate seq0 IDF1 0.938 -> 0.952 and moving
     recall 0.940 -> 0.955 (a track no longer jumps to a differently coloured car passing within the gate)."""
-    heading_half_window: int = 5
-    """A vehicle's heading is the direction of its path's motion from this many frames before to as many after
-    (1, the plain central difference, swung buses round at the image border: seq1 occlusion F1 0.756 -> 0.775)."""
+    heading_half_window_s: float = 1.0
+    """A vehicle's heading is the direction of its path's motion from this long before to as long after (5 frames
+    at 5 fps; 1 frame, the plain central difference, swung buses round at the image border: seq1 occlusion F1
+    0.756 -> 0.775)."""
     border_px: float = 2.0
     """A box edge this close to the image border is cut by it (the box covers the visible part only)."""
     unclip_max_frames: int = 1000
@@ -313,8 +315,11 @@ class Cameras:
         return np.r_[lo, hi - lo], float(zc[0])
 
 
-def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, colour: np.ndarray | None = None) -> list[list[int]]:
+def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, fps: float,
+         colour: np.ndarray | None = None) -> list[list[int]]:
     """Detection ids per track, in frame order."""
+    growth = cfg.gate_growth_ms / fps  # metres per hidden frame
+    max_gap = round(cfg.link_max_gap_s * fps)
     by_frame: dict[int, list[int]] = {}
     for i, f in enumerate(det["frame"]):
         by_frame.setdefault(f, []).append(i)
@@ -333,7 +338,7 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, colour: np.ndarra
         if live and ids:
             pred = np.array([t["pos"] + t["vel"] * (f - t["last"]) for t in live])
             D = np.linalg.norm(pred[:, None, :] - xy[ids][None, :, :], axis=2)
-            gate = np.array([cfg.gate_m + cfg.gate_growth_m * (f - t["last"] - 1) for t in live])
+            gate = np.array([cfg.gate_m + growth * (f - t["last"] - 1) for t in live])
             ok = D <= gate[:, None]
             if colour is not None:
                 dc = np.linalg.norm(np.array([t["col"] for t in live])[:, None, :] - colour[ids][None, :, :], axis=2)
@@ -358,7 +363,7 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, colour: np.ndarra
             tracks.append({"ids": [i], "pos": xy[i], "vel": np.zeros(2), "last": f, "alive": True,
                            "col": None if colour is None else colour[i]})
         for t in tracks:
-            if t["alive"] and f - t["last"] > cfg.link_max_gap_frames:
+            if t["alive"] and f - t["last"] > max_gap:
                 t["alive"] = False
     return [t["ids"] for t in tracks]
 
@@ -530,7 +535,7 @@ def tracklets(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: di
     W, H = frames["width"][0], frames["height"][0]
     _, image_dir = mf.input_paths(m, layout)
     colour = box_colours(frames, det, image_dir)
-    groups = link(len(frames["frame"]), cams, det, cfg, colour)
+    groups = link(len(frames["frame"]), cams, det, cfg, m.sample_rate_hz, colour)
 
     def plausible(p1, p0, f1, f0, c):
         n_vis = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
@@ -589,7 +594,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         allf = np.arange(fr[0], fr[-1] + 1)
         sm = np.column_stack([_moving_median(fr, P[:, k], 2) for k in range(2)])
         path = np.column_stack([np.interp(allf, fr, sm[:, k]) for k in range(2)])
-        h, idx = cfg.heading_half_window, np.arange(len(path))
+        h, idx = max(1, round(cfg.heading_half_window_s * m.sample_rate_hz)), np.arange(len(path))
         ahead, behind = path[np.minimum(idx + h, len(path) - 1)], path[np.maximum(idx - h, 0)]
         vel = (ahead - behind) / max(2 * h, 1)  # heading from the motion over 2 h frames (robust at cut boxes)
         yaw = np.arctan2(vel[:, 1], vel[:, 0])

@@ -176,3 +176,19 @@ def test_the_stitching_gap_is_a_time_not_a_frame_count():
             t0 = seen[-1][0] + gap_s
             back = [(t0 + k / fps, 5.0 * (t0 + k / fps)) for k in range(int(2 * fps))]
             assert _stitch_two(cfg, fps, seen, back) == joined, (fps, gap_s)
+
+
+def test_linking_bridges_the_same_hidden_time_at_any_frame_rate():
+    cfg = tracks.Config()
+    for fps in (5.0, 10.0, 30.0):
+        n = int(6 * fps)
+        cams = _nadir_cams(n, 0.0)
+        for hidden_s, one_track in ((0.8 * cfg.link_max_gap_s, True), (1.4 * cfg.link_max_gap_s, False)):
+            gap = set(range(int(2 * fps), int(2 * fps) + int(round(hidden_s * fps))))
+            fr = [f for f in range(n) if f not in gap]
+            x = np.array([-10.0 + 5.0 * f / fps for f in fr])  # 5 m/s along x, seen from 50 m (10 px a metre)
+            u, v = 500 * x / 49.25 + 480, np.full(len(fr), 270.0)
+            det = {"frame": fr, "x": list(u - 22), "y": list(v - 9), "w": [44.0] * len(fr), "h": [18.0] * len(fr),
+                   "class_id": [1] * len(fr)}
+            groups = tracks.link(n, cams, det, cfg, fps)
+            assert (len(groups) == 1) == one_track, (fps, hidden_s, [len(g) for g in groups])
