@@ -382,7 +382,12 @@ def unclipped_positions(groups: list[list[int]], det: dict, cams: Cameras, cfg: 
     half a vehicle inside the true one: a parked car entering and leaving a forward flight's view drifted 2-3 m
     (smoothed; 0.2-0.4 m from its boxes inside the image), enough to pass for a slow mover. The cut box keeps its
     edge inside the image and takes the cut side's size from the track's nearest box clear of the border (the
-    object's apparent size changes slowly); a track with no such box within ``unclip_max_frames`` keeps its cast."""
+    object's apparent size changes slowly); a track with no such box within ``unclip_max_frames`` keeps its cast.
+
+    Stitching keeps the plain cast too. Stitched on these positions (each link group completed from its own clear
+    boxes; the tracks stage of the first and fifth sweeps and seq0/seq1 rerun, code not kept): IDF1 seq1 0.977 ->
+    0.988 and 5603 0.969 -> 0.990, but 5001 0.908 -> 0.760 and seq0 0.978 -> 0.961, seq0 moving recall 0.970 ->
+    0.955."""
     xy = det["_xy"].copy()
     fr = np.asarray(det["frame"])
     B = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
