@@ -89,7 +89,13 @@ def _rectifier(K: np.ndarray, Ri: np.ndarray, Ci: np.ndarray, Cj: np.ndarray, si
 
 def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj, uv: np.ndarray,
              p: StereoParams) -> tuple[np.ndarray, np.ndarray]:
-    """z-depth (camera i) and its sigma at pixels uv of frame i from the pair (i, j); NaN where no match."""
+    """z-depth (camera i) and its sigma at pixels uv of frame i from the pair (i, j); NaN where no match.
+
+    A match counts only where both SGBM blocks lie on their own image's pixels: past an image's edge the
+    rectified image is the warp's black fill, and SGBM returns a disparity there all the same. On sweep seed 5004
+    (one frame's stereo against its truth depth, a throwaway script), among the cells kept as structure the share
+    whose depth is within 10 % of the truth went 0.44 -> 0.86 in the left tenth of frame 20, 0.79 -> 0.95 in the
+    rest of it, 0.69 -> 0.97 in frame 100."""
     H, W = img_i.shape[:2]
     s = min(1.0, p.work_width / W)
     size = (int(round(W * s)), int(round(H * s)))
@@ -102,6 +108,12 @@ def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj
     Hj = Kr @ Rr @ Rj.T @ np.linalg.inv(Ks)
     r1 = cv2.warpPerspective(gi, Hi, out, flags=cv2.INTER_LINEAR)
     r2 = cv2.warpPerspective(gj, Hj, out, flags=cv2.INTER_LINEAR)
+    # where each rectified image holds its own pixels, less half a block: a block reaching past an image's edge
+    # compares against the warp's black fill, and SGBM finds a disparity there all the same
+    one = np.full(gi.shape, 255, np.uint8)
+    kern = np.ones((p.block, p.block), np.uint8)
+    own1 = cv2.erode(cv2.warpPerspective(one, Hi, out, flags=cv2.INTER_NEAREST), kern) > 0
+    own2 = cv2.erode(cv2.warpPerspective(one, Hj, out, flags=cv2.INTER_NEAREST), kern) > 0
     f = float(Kr[0, 0])
     n_d = 16 * int(np.clip(np.ceil(f * B / 8.0 / 16), 2, 12))  # up to f·B / 8 m: structure 8 m from the camera
     sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=n_d, blockSize=p.block, P1=8 * p.block ** 2,
@@ -115,6 +127,12 @@ def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj
     d = np.full(len(uv), np.nan, np.float32)
     d[ok] = disp[vr[ok].astype(int), ur[ok].astype(int)]
     d[d <= 0.5] = np.nan
+    # a match counts only where both blocks lie on their images' own pixels
+    k = np.flatnonzero(ok & np.isfinite(d))
+    u2 = np.round(ur[k] - d[k]).astype(int)
+    own = own1[vr[k].astype(int), ur[k].astype(int)] & (u2 >= 0)
+    own[u2 >= 0] &= own2[vr[k][u2 >= 0].astype(int), u2[u2 >= 0]]
+    d[k[~own]] = np.nan
     with np.errstate(divide="ignore", invalid="ignore"):
         Zr = f * B / d
         Xr = np.column_stack([(ur - Kr[0, 2]) / f * Zr, (vr - Kr[1, 2]) / f * Zr, Zr])

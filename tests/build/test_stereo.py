@@ -63,3 +63,51 @@ def test_stereo_depth_of_the_tiny_sequence_against_its_truth(tiny_build):
     assert len(e) > 0.3 * 3 * len(S.uv)  # most of the image matched
     assert np.median(e) < 0.03
     assert n_struct > 100  # tiny's central tree is found
+
+
+def _ground_view(K, R, C, W, H, texture, metres_per_px):
+    """A camera's image of a textured flat ground (z = 0), and each pixel's ground point."""
+    import cv2
+
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ R  # world directions
+    s = -C[2] / rays[..., 2]
+    X = C[None, None, :2] + s[..., None] * rays[..., :2]
+    mx = (X[..., 0] / metres_per_px + texture.shape[1] / 2).astype(np.float32)
+    my = (X[..., 1] / metres_per_px + texture.shape[0] / 2).astype(np.float32)
+    img = cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), X
+
+
+def test_stereo_finds_no_depth_where_the_partner_never_saw_the_ground():
+    """Pixels of frame i whose ground the partner frame does not see have nothing to match, and the ground both
+    see gets its depth. (On the generated renders SGBM also returned disparities whose match lay on the
+    rectification's black fill, structure 12-15 m up at the left edge of sweep seed 5004; this clean textured pair
+    provokes few of those, 2-3 % of the unseen cells at 45 and 80 degrees of pitch, so the test holds the
+    behaviour and the sweep measures the effect.)"""
+    import cv2
+
+    W, H = 640, 360
+    K = intrinsics_matrix(300.0, 300.0, W / 2, H / 2)
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.integers(0, 255, (1600, 1600)).astype(np.uint8), (0, 0), 1.5)
+    Ri = rotation(0.0, np.deg2rad(70))  # 70 degrees below the horizon
+    Rj = rotation(0.0, np.deg2rad(62))  # the partner pitched up by 8 degrees: it misses the near ground i sees
+    Ci, Cj = np.array([0.0, 0.0, 40.0]), np.array([0.0, 3.0, 40.0])
+    img_i, Xi = _ground_view(K, Ri, Ci, W, H, texture, 0.05)
+    img_j, _ = _ground_view(K, Rj, Cj, W, H, texture, 0.05)
+    ti, tj = -Ri @ Ci, -Rj @ Cj
+    u, v = np.meshgrid(np.arange(4, W, 8) + 0.5, np.arange(4, H, 8) + 0.5)
+    uv = np.column_stack([u.ravel(), v.ravel()])
+    z, _ = stereo.depth_at(img_i, img_j, K, Ri, ti, Rj, tj, uv, stereo.StereoParams())
+    # where frame j sees each pixel's ground point
+    G = np.column_stack([Xi[uv[:, 1].astype(int), uv[:, 0].astype(int)], np.zeros(len(uv))])
+    uj, zj = project(K, Rj, tj, G)
+    seen_by_j = (zj > 0) & (uj[:, 0] >= 8) & (uj[:, 0] < W - 8) & (uj[:, 1] >= 8) & (uj[:, 1] < H - 8)
+    unseen = (zj > 0) & ((uj[:, 0] < -8) | (uj[:, 0] >= W + 8) | (uj[:, 1] < -8) | (uj[:, 1] >= H + 8))
+    z_true = (G - Ci) @ Ri[2]
+    assert unseen.sum() > 100 and seen_by_j.sum() > 500
+    assert np.isfinite(z[unseen]).mean() < 0.02
+    ok = seen_by_j & np.isfinite(z)
+    assert ok.sum() > 0.5 * seen_by_j.sum()
+    assert np.median(np.abs(z[ok] - z_true[ok]) / z_true[ok]) < 0.01
