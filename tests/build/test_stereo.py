@@ -48,7 +48,7 @@ def test_stereo_depth_of_the_tiny_sequence_against_its_truth(tiny_build):
     S = depth.StereoStructure(lay, mf.load("tiny"), frames, poses, K, depth.Config())
     cam = json.loads((lay.truth / "camera.json").read_text())
     st = cam["depth_stride"]
-    errs, n_struct = [], 0
+    errs, n_struct, n_struct_right = [], 0, 0
     for i in (5, 20, 35):
         z, sig, keep = S.stereo(i)
         with np.load(lay.truth / "depth" / f"{i:06d}.npz") as t:
@@ -58,11 +58,16 @@ def test_stereo_depth_of_the_tiny_sequence_against_its_truth(tiny_build):
         truth = dt[r, c]
         ok = np.isfinite(z) & (truth > 0)
         errs.append(np.abs(z[ok] - truth[ok]) / truth[ok])
-        n_struct += int(keep.sum())
+        k = keep & (truth > 0)
+        n_struct += int(k.sum())
+        n_struct_right += int((np.abs(z[k] - truth[k]) / truth[k] < 0.1).sum())
     e = np.concatenate(errs)
     assert len(e) > 0.3 * 3 * len(S.uv)  # most of the image matched
     assert np.median(e) < 0.03
     assert n_struct > 100  # tiny's central tree is found
+    # the cells kept as structure hold the truth's depth: 0.978 of them within 10 %; 0.952 when matches whose
+    # blocks lay on the rectification's black fill counted too
+    assert n_struct_right / n_struct > 0.97
 
 
 def _ground_view(K, R, C, W, H, texture, metres_per_px):
