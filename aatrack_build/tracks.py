@@ -59,8 +59,9 @@ class Config:
     at the joined ends ...
     A vehicle whose speed changes monotonically over the gap averages a speed between its speeds at the two
     ends, so the test is against that interval, widened by this and ``stitch_speed_drop_ms`` for the end speeds'
-    error (a two-detection tracklet's speed errs by 2 m/s). Against the ends' mean speed instead, which it replaced,
-    a car seen at 7 m/s then for two frames at an apparent 2 m/s could not be joined 8 frames on at 7.7 m/s. With
+    error (a two-detection tracklet's speed is one displacement's jitter). Against the ends' mean speed instead,
+    which it replaced, a car seen at 7 m/s then for two frames at an apparent 2 m/s could not be joined 8 frames on
+    at 7.7 m/s. With
     the interval (the tracks stage of the sweeps' builds rerun): held-out 5005 moving recall 0.833 -> 1.0, precision
     0.833 -> 0.857, IDF1 0.842 -> 0.885, 5007 occlusion F1 0.875 -> 0.884, seq0 IDF1 0.966 -> 0.978; no other figure
     of the twelve variants, seq0 or seq1 moves by more than 0.003."""
