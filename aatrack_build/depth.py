@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -415,8 +416,12 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         V, F = np.vstack([V, Vv]).astype(np.float32), np.vstack([F, Fv + len(V)]).astype(np.int32)
     baker = Baker(V, F, cfg, K, W, Hh, ground)
 
+    from .pipeline import code_version
+
     work = layout.work("depth")
-    key = hashlib.sha256(json.dumps([asdict(cfg), _sha(layout.poses), _sha(layout.points), _sha(layout.ground_plane)]).encode()).hexdigest()
+    # maps baked before a kill are reused only under the same settings, inputs and code
+    key = hashlib.sha256(json.dumps([asdict(cfg), _sha(layout.poses), _sha(layout.points), _sha(layout.ground_plane),
+                                     code_version(sys.modules[__name__])]).encode()).hexdigest()
     if work.exists() and (not (work / "key").exists() or (work / "key").read_text() != key):
         shutil.rmtree(work)
     (work / "maps").mkdir(parents=True, exist_ok=True)

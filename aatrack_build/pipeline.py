@@ -28,6 +28,21 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_BUILD_ROOT = ROOT / "build"
 
 
+def code_version(mod) -> str:
+    """Digest of a stage module's source and of the modules it names in ``CODE``: a stage whose code changed is
+    stale, and a stage's resumable scratch made by other code is not reused."""
+    files = [Path(mod.__file__)]
+    for extra in getattr(mod, "CODE", ()):
+        spec = importlib.util.find_spec(extra)
+        if spec and spec.origin:
+            files.append(Path(spec.origin))
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 @dataclass(frozen=True)
 class StageDef:
     name: str
@@ -133,17 +148,7 @@ class Pipeline:
         return own
 
     def code_version(self, name: str) -> str:
-        mod = self.module(name)
-        files = [Path(mod.__file__)]
-        for extra in getattr(mod, "CODE", ()):
-            spec = importlib.util.find_spec(extra)
-            if spec and spec.origin:
-                files.append(Path(spec.origin))
-        h = hashlib.sha256()
-        for f in files:
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
-        return h.hexdigest()[:16]
+        return code_version(self.module(name))
 
     def fingerprint(self, name: str) -> dict:
         inputs = {}

@@ -92,6 +92,37 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_artifacts(tiny_build, tmp_pa
     assert [k for k in got if got[k] != reference[k]] == []
 
 
+def test_depth_maps_baked_by_other_code_before_a_kill_are_not_resumed(tiny_build, tmp_path, monkeypatch):
+    """A kill leaves the depth stage's finished maps for the rerun; if the code changed in between, those maps are
+    the old code's and are baked again. (A code change between a kill and its rerun cannot be provoked from
+    outside: the old code is stood in for by a code version and a bake that zeroes the depths, and the kill by an
+    exception after three maps.)"""
+    import aatrack_build.pipeline as pipeline
+    from aatrack_build import depth
+
+    p = _copy(tiny_build, tmp_path)
+    reference = {f.name: sha256_file(f) for f in sorted(tiny_build.layout.depth.glob("0*.npz"))}
+    real_bake, real_version, baked = depth.Baker.bake, pipeline.code_version, []
+
+    def old_bake(self, R, t, image=None):
+        if len(baked) == 3:
+            raise RuntimeError("killed")
+        baked.append(1)
+        out = real_bake(self, R, t, image)
+        return {**out, "depth": np.zeros_like(out["depth"])}
+
+    monkeypatch.setattr(depth.Baker, "bake", old_bake)
+    monkeypatch.setattr(pipeline, "code_version", lambda mod: "the old code")
+    with pytest.raises(RuntimeError, match="killed"):
+        depth.run(p.config("depth"), p.layout, p.manifest)
+    assert len(list((p.layout.work("depth") / "maps").glob("0*.npz"))) == 3
+    monkeypatch.setattr(depth.Baker, "bake", real_bake)
+    monkeypatch.setattr(pipeline, "code_version", real_version)
+    depth.run(p.config("depth"), p.layout, p.manifest)
+    got = {f.name: sha256_file(f) for f in sorted(p.layout.depth.glob("0*.npz"))}
+    assert got == reference
+
+
 def test_nothing_changed_skips_every_stage(tiny_build, tmp_path):
     p = _copy(tiny_build, tmp_path)
     p.run(until="check")  # first run on the copy: checksums of the moved files are computed once
