@@ -346,12 +346,14 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
     phases taken from the cache)."""
     from . import colmap
 
-    c = asdict(cfg)
     from . import vehicle_mask
+    from .pipeline import code_version
+
+    c = asdict(cfg)
 
     fkey = _digest({"names": names, "images": _images_digest(image_dir, names), "pycolmap": colmap.version(),
                     "boxes": vehicle_mask.boxes_digest(layout.detections) if cfg.mask_vehicles else None,
-                    "code": _code_version("aatrack_build.vehicle_mask") if cfg.mask_vehicles else None,
+                    "code": code_version(vehicle_mask) if cfg.mask_vehicles else None,
                     **{k: c[k] for k in FEATURE_KEYS}})
     mkey = _digest({"features": fkey, **{k: c[k] for k in MATCH_KEYS}})
     cache = layout.cache("sfm")
@@ -435,12 +437,6 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _code_version(module: str) -> str:
-    import importlib
-
-    return _sha(Path(importlib.import_module(module).__file__))
-
-
 def keyframes(names: list[str], step: int) -> list[str]:
     """Every ``step``-th frame from the first."""
     return list(names[::max(step, 1)])
@@ -513,9 +509,3 @@ def _ranges(ix: list[int]) -> str:
         if i is not None:
             start = prev = i
     return ", ".join(out)
-
-
-def _sha(p: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(p.read_bytes()).hexdigest()

@@ -129,9 +129,8 @@ def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj
     d[d <= 0.5] = np.nan
     # a match counts only where both blocks lie on their images' own pixels
     k = np.flatnonzero(ok & np.isfinite(d))
-    u2 = np.round(ur[k] - d[k]).astype(int)
-    own = own1[vr[k].astype(int), ur[k].astype(int)] & (u2 >= 0)
-    own[u2 >= 0] &= own2[vr[k][u2 >= 0].astype(int), u2[u2 >= 0]]
+    row, u2 = vr[k].astype(int), np.round(ur[k] - d[k]).astype(int)
+    own = own1[row, ur[k].astype(int)] & (u2 >= 0) & own2[row, np.maximum(u2, 0)]
     d[k[~own]] = np.nan
     with np.errstate(divide="ignore", invalid="ignore"):
         Zr = f * B / d
