@@ -80,51 +80,76 @@ def _baseline_renderer():
     return Baseline
 
 
-@bench
-def synth_render() -> dict:
-    """Rendering one generated frame (ray casting, shading, masks, truth rows, JPEG) at the default size and at
-    1920x1080: today's renderer and the one of ``RENDER_BASELINE``, alternating frame by frame on the same frames
-    in one process, with every written file compared byte for byte."""
+def _render_worker(kind: str, width: int, height: int, frames: int, conn) -> None:
+    """One renderer (``kind``: today's or the baseline) in its own process: renders the frames it is sent and
+    answers each with its seconds and the digests of the frame's files."""
     import dataclasses
     import hashlib
-
-    import numpy as np
 
     from aatrack_build import synth
     from aatrack_build.synth import render
 
-    baseline = _baseline_renderer()
-    kinds = {"today": render.Renderer, **({"baseline": baseline} if baseline else {})}
-    out = {"baseline_commit": RENDER_BASELINE if baseline else None}
-    for w, h in ((960, 540), (1920, 1080)):
-        cfg = dataclasses.replace(synth.Config(), frames=12, width=w, height=h)
-        world = synth.World(cfg)
-        tex = world.texture()
-        rs = {k: R(world.K, w, h, tex, cfg.scene_extent_m, cfg.texture_res_m, world.trees, world.buildings,
-                   4 * cfg.scene_extent_m, world.detail) for k, R in kinds.items()}
-        ts = {k: [] for k in rs}
-        same = True
-        with tempfile.TemporaryDirectory() as d:
-            for i in range(8):
-                digests = {}
-                for k, r in rs.items():
-                    work = Path(d) / k
-                    work.mkdir(exist_ok=True)
-                    t0 = time.perf_counter()
-                    synth.render_frame(world, r, i, work)
-                    ts[k].append(time.perf_counter() - t0)
-                    digests[k] = [hashlib.sha1((work / f"{i:06d}.{e}").read_bytes()).hexdigest()
-                                  for e in ("jpg", "json", "npz")]
-                same &= len({tuple(v) for v in digests.values()}) == 1
-        med = {k: statistics.median(v[1:]) for k, v in ts.items()}
+    R = render.Renderer if kind == "today" else _baseline_renderer()
+    cfg = dataclasses.replace(synth.Config(), frames=frames, width=width, height=height)
+    world = synth.World(cfg)
+    r = R(world.K, width, height, world.texture(), cfg.scene_extent_m, cfg.texture_res_m, world.trees,
+          world.buildings, 4 * cfg.scene_extent_m, world.detail)
+    with tempfile.TemporaryDirectory() as d:
+        conn.send("ready")
+        while (i := conn.recv()) is not None:
+            t0 = time.perf_counter()
+            synth.render_frame(world, r, i, Path(d))
+            dt = time.perf_counter() - t0
+            conn.send((dt, [hashlib.sha1((Path(d) / f"{i:06d}.{e}").read_bytes()).hexdigest()
+                            for e in ("jpg", "json", "npz")]))
+
+
+@bench
+def synth_render() -> dict:
+    """Rendering one generated frame (ray casting, shading, masks, truth rows, JPEG) at the default size and at
+    1920x1080: today's renderer and the one of ``RENDER_BASELINE``, each in its own process (today's sets the
+    process's allocator, see ``render.keep_freed_memory``), on the same frames in blocks of four, one renderer's
+    block after the other's; a block's first frame is left out of the median (the process wakes from waiting),
+    so the figure is the per-frame time of a sequence being rendered. Every written file is compared byte for
+    byte."""
+    import multiprocessing as mp
+
+    kinds = ["today"] + (["baseline"] if _baseline_renderer() else [])
+    out = {"baseline_commit": RENDER_BASELINE if len(kinds) > 1 else None}
+    ctx = mp.get_context("spawn")
+    block = 4
+    for (w, h), frames in (((960, 540), 24), ((1920, 1080), 16)):
+        procs = {}
+        for k in kinds:
+            mine, theirs = ctx.Pipe()
+            p = ctx.Process(target=_render_worker, args=(k, w, h, frames, theirs), daemon=True)
+            p.start()
+            procs[k] = (p, mine)
+        ts = {k: [] for k in kinds}
+        digests = {k: {} for k in kinds}
+        try:
+            for _, conn in procs.values():
+                conn.recv()
+            for first in range(0, frames, block):
+                for k, (_, conn) in procs.items():
+                    for i in range(first, first + block):
+                        conn.send(i)
+                        dt, digests[k][i] = conn.recv()
+                        if i > first:
+                            ts[k].append(dt)
+        finally:
+            for p, conn in procs.values():
+                conn.send(None)
+                p.join(60)
+        med = {k: statistics.median(v) for k, v in ts.items()}
         out[f"{w}x{h}_s_per_frame"] = round(med["today"], 3)
         out[f"{w}x{h}_frames_per_s"] = round(1 / med["today"], 2)
-        if baseline:
+        if len(kinds) > 1:
             out[f"{w}x{h}_baseline_s_per_frame"] = round(med["baseline"], 3)
             out[f"{w}x{h}_speedup"] = round(med["baseline"] / med["today"], 2)
-            out[f"{w}x{h}_byte_identical"] = bool(same)
-    out["note"] = ("one process, Open3D's ray caster on every core; `synth` renders with one process per core (2 "
-                   "here) for long sequences")
+            out[f"{w}x{h}_byte_identical"] = digests["today"] == digests["baseline"]
+    out["note"] = ("Open3D's ray caster on every core, the sensor noise on a second thread; `synth` renders with "
+                   "one process per core (2 here) for long sequences")
     return out
 
 

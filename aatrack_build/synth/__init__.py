@@ -305,7 +305,8 @@ def render_frame(world: World, renderer, i: int, work: Path) -> None:
             row["det"] = (l_, t_, r_ - l_, b_ - t_)
         rows.append(row)
     stride = cfg.truth_depth_stride
-    d16 = np.where(np.isfinite(depth), depth, 0)[stride // 2::stride, stride // 2::stride].astype(np.float16)
+    d16 = depth[stride // 2::stride, stride // 2::stride]
+    d16 = np.where(np.isfinite(d16), d16, 0).astype(np.float16)
     veh = (vis >= 0)[stride // 2::stride, stride // 2::stride]
     tmp = work / f".{i:06d}.tmp"
     np.savez_compressed(tmp.with_suffix(".npz"), depth=d16, vehicle=np.packbits(veh), shape=np.array(veh.shape))

@@ -3,10 +3,15 @@
 Static geometry (ground, trees, buildings) lives in one scene built once;
 the vehicles of a frame go into a small scene built per frame; per pixel the
 nearer hit wins. Colour lookup is done in bulk (cv2.remap for the ground's
-mip-mapped texture, per-triangle materials for the rest).
+mip-mapped texture, per-triangle materials for the rest); the sensor noise is
+drawn on a second thread while the frame is shaded.
 """
 
 from __future__ import annotations
+
+import ctypes
+import ctypes.util
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -19,6 +24,7 @@ from .scene import Mesh
 SUN = np.array([0.45, -0.35, 0.82]) / np.linalg.norm([0.45, -0.35, 0.82])
 GLASS = np.array([0.10, 0.13, 0.17])
 CAR_TRIS = 24  # two boxes
+VEHICLE = 100  # the geometry id a pixel whose nearest hit is a vehicle gets
 
 
 def car_mesh(dims) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -61,9 +67,10 @@ def remap_points(src: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -
     n = len(mx)
     cols = 1024
     rows = -(-n // cols)
-    pad = rows * cols - n
-    X = np.pad(mx.astype(np.float32), (0, pad)).reshape(rows, cols)
-    Y = np.pad(my.astype(np.float32), (0, pad)).reshape(rows, cols)
+    X = np.zeros(rows * cols, np.float32)
+    Y = np.zeros(rows * cols, np.float32)
+    X[:n], Y[:n] = mx, my
+    X, Y = X.reshape(rows, cols), Y.reshape(rows, cols)
     out = cv2.remap(src, X, Y, cv2.INTER_LINEAR, borderMode=border)
     return out.reshape(rows * cols, -1)[:n] if src.ndim == 3 else out.reshape(-1)[:n]
 
@@ -82,10 +89,40 @@ def terrain_mesh(terrain, extent: float) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
+def keep_freed_memory() -> None:
+    """Let glibc's allocator keep freed memory for the next frame instead of handing it back to the system: each
+    frame allocates and frees the same arrays (Open3D's hit records, the shading's temporaries), and faulting
+    their pages in again took a tenth to a sixth of a frame (the renderer before the noise thread with and without
+    it, each in its own process side by side: 960x540 151.7 -> 137.0 ms, 1920x1080 475.4 -> 403.6 ms a frame,
+    one run). Arrays up to 32 MB come from the heap, which is trimmed only when 1 GB lies free at its top; the
+    process keeps its peak. Process-wide, so the renderer's benchmark runs each renderer in its own process. A
+    no-op without glibc."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    mallopt(M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest
+
+
+def sensor_noise(rng: np.random.Generator, sigma: float, draws: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``rng.normal(0, sigma, out.shape)`` as float32 in ``out``, drawn into ``draws`` (float64, out's shape):
+    NumPy's ``normal(0, s)`` is ``0 + s * standard_normal()`` draw for draw, so the frames do not change
+    (``tests/build/test_synth.py`` holds NumPy to it); the buffers are the renderer's own, reused frame to frame."""
+    rng.standard_normal(out=draws)
+    draws *= sigma
+    draws += 0.0  # as normal's 0 + s * z: no negative zeros
+    out[...] = draws
+    return out
+
+
 class Renderer:
     def __init__(self, K: np.ndarray, width: int, height: int, texture: np.ndarray, tex_extent: float, tex_res: float,
                  trees: Mesh, buildings: Mesh, ground_extent: float, detail: np.ndarray, terrain=None):
         """``terrain``: the ground's relief (an ``aatrack_core.ground.Ground``); None or flat: the plane z = 0."""
+        keep_freed_memory()
         self.K, self.w, self.h = K, width, height
         self.rays_c = pixel_rays(K, width, height).reshape(-1, 3)
         self.static = RayScene()
@@ -108,6 +145,9 @@ class Renderer:
         r2 = ((xx - width / 2) / width) ** 2 + ((yy - height / 2) / height) ** 2
         self._vignette = (1 - 0.35 * r2)[..., None].astype(np.float32)
         self._rays = np.empty((height * width, 6), np.float32)
+        self._noise64 = np.empty((height, width, 3))
+        self._noise = np.empty((height, width, 3), np.float32)
+        self._noise_thread = ThreadPoolExecutor(1)
 
     def _ground_colour(self, X: np.ndarray, footprint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Trilinear lookup in the texture's mip levels: each point blends its level ``lo`` (weight 1 - frac) and
@@ -128,7 +168,7 @@ class Renderer:
         for k in range(len(self.mips)):
             a, b, c = ends[2 * k], ends[2 * k + 1], ends[2 * k + 2]  # [a, b) blend two levels, [b, c) one
             if c > a:
-                out[a:c] = (1 - frac[a:c]) * self._mip_lookup(k, col[a:c], row[a:c])
+                np.multiply(1 - frac[a:c], self._mip_lookup(k, col[a:c], row[a:c]), out=out[a:c], casting="same_kind")
             if b > a and k + 1 < len(self.mips):
                 out[a:b] += frac[a:b] * self._mip_lookup(k + 1, col[a:b], row[a:b])
         return order, out
@@ -189,8 +229,9 @@ class Renderer:
         unoccluded car index (H, W) int32.
 
         Each surface's colour is computed on its own pixels only (index arrays, no full-frame temporaries), the
-        vehicles are cast only where they can be seen, and the vignetting is made once: ``make bench``
-        synth_render compares it with the renderer before this, whose output it reproduces byte for byte."""
+        vehicles are cast only where they can be seen, the vignetting is made once and the sensor noise (the
+        generator's first draws of the frame) is drawn while the frame is shaded: ``make bench`` synth_render
+        compares it with the renderer before this, whose output it reproduces byte for byte."""
         C = -R.T @ t
         C32 = C.astype(np.float32)
         dirs = self.rays_c @ R.astype(np.float32)
@@ -198,13 +239,11 @@ class Renderer:
         rays[:, :3] = C32
         rays[:, 3:] = dirs
         hs = self.static.cast(rays)
-        depth = hs["t"].copy()
+        noise = self._noise_thread.submit(sensor_noise, rng, noise_sigma, self._noise64, self._noise)
+        depth, normal, geom, prim = hs["t"], hs["normal"], hs["geom"], hs["prim"]  # the cast's own: written in place
         n = len(depth)
         car_vis = np.full(n, -1, np.int32)
         car_all = np.full(n, -1, np.int32)
-        normal = np.array(hs["normal"])
-        geom = hs["geom"].astype(np.int64)
-        prim = hs["prim"].astype(np.int64)
         dyn = self.vehicles_scene(cars)
         if dyn is not None:
             sc, mats, V = dyn
@@ -218,7 +257,7 @@ class Renderer:
             car_vis[j] = car_all[j]
             depth[j] = hd["t"][k]
             _put_rows(normal, j, _rows(hd["normal"], k))
-            geom[j] = 100
+            geom[j] = VEHICLE
             prim[j] = hd["prim"][k]
         rgb = np.zeros((n, 3), np.float32)
 
@@ -231,7 +270,7 @@ class Renderer:
         # ground
         at, d, X = surface(self.g_ground)
         if len(at):
-            ray_len = np.linalg.norm(d, axis=1)
+            ray_len = np.sqrt((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2])  # np.linalg.norm's sum
             cosi = np.abs(d[:, 2]) / ray_len
             foot = depth[at] * ray_len / self.K[0, 0] / np.maximum(cosi, 0.05)
             order, colour = self._ground_colour(X, foot)
@@ -259,7 +298,7 @@ class Renderer:
             col[roof] = (90 + 60 * d[roof])[:, None] * np.array([1.0, 0.98, 0.95])
             _put_rows(rgb, at, col)
         # vehicles
-        at = np.flatnonzero(geom == 100)
+        at = np.flatnonzero(geom == VEHICLE)
         if len(at):
             colours = np.array([c[2] for c in cars], np.float32) * 255
             col = colours[car_vis[at]]
@@ -275,7 +314,7 @@ class Renderer:
         # lens: slight blur and vignetting; sensor: noise
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
         img *= self._vignette
-        img += rng.normal(0, noise_sigma, img.shape).astype(np.float32)
+        img += noise.result()
         rgb8 = np.clip(img, 0, 255).astype(np.uint8)
-        return (rgb8, depth.reshape(self.h, self.w).astype(np.float32), car_vis.reshape(self.h, self.w),
+        return (rgb8, depth.reshape(self.h, self.w), car_vis.reshape(self.h, self.w),
                 car_all.reshape(self.h, self.w))

@@ -84,6 +84,21 @@ def test_killed_render_resumes_to_the_same_bytes(tiny_build, tmp_path):
         assert diff == [], diff[:5]
 
 
+def test_the_sensor_noise_is_numpy_s_normal_draw_for_draw():
+    """The renderer draws its noise as standard normals scaled in its own buffers (on a second thread); the
+    frames stay the same only while NumPy's normal(0, s) is 0 + s * standard_normal() draw for draw, and the
+    generator goes on from the same state (the detections' jitter and misses are drawn next)."""
+    from aatrack_build.synth import render
+
+    shape = (37, 53, 3)
+    for sigma in (2.0, 0.7, 0.0):
+        a, b = np.random.default_rng([7, 2, 3]), np.random.default_rng([7, 2, 3])
+        want = a.normal(0, sigma, shape).astype(np.float32)
+        got = render.sensor_noise(b, sigma, np.empty(shape), np.empty(shape, np.float32))
+        assert got.tobytes() == want.tobytes(), sigma
+        assert a.random() == b.random(), sigma
+
+
 def test_vehicles_are_cast_only_where_they_can_be_seen_and_the_image_is_the_same():
     """The renderer casts the vehicles' rays only inside their projected boxes; with cars in view, beside it,
     behind the camera and across its plane, the frame equals the one cast on every pixel, byte for byte."""
