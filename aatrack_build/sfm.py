@@ -77,7 +77,11 @@ class Config:
     altitude_sigma_m: float = 1.0
     """Standard deviation of the reported altitude: a barometer drifts by about a metre over a flight."""
     max_features: int = 1600
-    """SIFT features per image."""
+    """SIFT features per image. 800 was measured (seq0's first 300 frames, the stage's masks and mapper options,
+    each cap after the other in one run): extraction 25.2 -> 27.0 s, matching 31.4 -> 20.7 s, mapping 89.0 ->
+    50.9 s (1.5x for the three) at a worse camera error (0.0298 -> 0.0358 % of the path) and focal length (+0.36
+    -> +0.53 % off the truth); not kept. The sweep's 640x360 frames hold fewer than 800 features anyway (5001 and
+    5005 gave the same points under either cap), so the cap binds on the larger frames only."""
     first_octave: int = 0
     """SIFT's first octave; COLMAP's default -1 doubles the image first (about 3x slower, for small images)."""
     overlap: int = 8
