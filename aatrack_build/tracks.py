@@ -144,7 +144,11 @@ class Config:
     """Depth evidence: a pixel of the object is hidden when the depth map's structure is this much nearer."""
     depth_min_fraction: float = 0.1
     """Occluded when at least this fraction of the object's pixels (a cuboid of the class's size, ray-cast on the
-    depth grid, inside the image) are hidden by structure: the truth's rule, visible fraction below 0.9."""
+    depth grid, inside the image) are hidden by structure: the truth's rule, visible fraction below 0.9. The false
+    flags outnumber the misses (precision 0.79-0.91 against recall 0.88-1.0 on most sweep builds), but a higher bar
+    loses more than it gains (tracks stage rerun on the sweep's builds 5000-5007, 5600-5603; occlusion F1 median /
+    worst, 0.1 -> 0.15 -> 0.2): tune half 0.923 / 0.889 -> 0.889 / 0.857 -> 0.894 / 0.824, held-out 0.888 / 0.844
+    -> 0.878 / 0.789 -> 0.828 / 0.722."""
     depth_smooth_frames: int = 3
     """The hidden fraction is a running median over this many frames before the threshold."""
     depth_fit_near_px: float = 24.0
