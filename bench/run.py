@@ -315,10 +315,9 @@ def sfm_mapping() -> dict:
         row["map_speedup"] = round(row["every_frame"]["map_s_per_frame"] / row["keyframes"]["map_s_per_frame"], 2)
         out[seq] = row
     out["map_speedup"] = min(out[s]["map_speedup"] for s in ("seq0", "sweep_5000"))
-    out["default_keyframe_step"] = sfm.Config().keyframe_step
-    out["note"] = (f"map_speedup is that of keyframes {KEYFRAME_STEP} apart over mapping every frame"
-                   + ("; the stage's default maps every frame, so it does not run at this speed"
-                      if sfm.Config().keyframe_step == 1 else ""))
+    out["default_keyframe_step"] = step = sfm.Config().keyframe_step
+    out["note"] = (f"map_speedup is that of keyframes {KEYFRAME_STEP} apart over mapping every frame; the stage's "
+                   f"default keyframe_step is {step}")
     return out
 
 
