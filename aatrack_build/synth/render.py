@@ -18,6 +18,7 @@ import numpy as np
 
 from aatrack_core.geometry import pixel_rays
 from aatrack_core.o3d import INVALID_ID, RayScene
+from aatrack_core.threads import OneBlasThread
 
 from .scene import Mesh
 
@@ -123,6 +124,7 @@ class Renderer:
                  trees: Mesh, buildings: Mesh, ground_extent: float, detail: np.ndarray, terrain=None):
         """``terrain``: the ground's relief (an ``aatrack_core.ground.Ground``); None or flat: the plane z = 0."""
         keep_freed_memory()
+        self._one_blas = OneBlasThread()
         self.K, self.w, self.h = K, width, height
         self.rays_c = pixel_rays(K, width, height).reshape(-1, 3)
         self.static = RayScene()
@@ -226,12 +228,17 @@ class Renderer:
 
     def render(self, R: np.ndarray, t: np.ndarray, cars: list, rng: np.random.Generator, noise_sigma: float):
         """Returns rgb (H, W, 3) uint8, z-depth (H, W) float32, visible car index (H, W) int32 (-1 none),
-        unoccluded car index (H, W) int32.
+        unoccluded car index (H, W) int32, rendered with NumPy's BLAS on one thread
+        (``aatrack_core.threads.OneBlasThread``).
 
         Each surface's colour is computed on its own pixels only (index arrays, no full-frame temporaries), the
         vehicles are cast only where they can be seen, the vignetting is made once and the sensor noise (the
         generator's first draws of the frame) is drawn while the frame is shaded: ``make bench`` synth_render
         compares it with the renderer before this, whose output it reproduces byte for byte."""
+        with self._one_blas:
+            return self._render(R, t, cars, rng, noise_sigma)
+
+    def _render(self, R, t, cars, rng, noise_sigma):
         C = -R.T @ t
         C32 = C.astype(np.float32)
         dirs = self.rays_c @ R.astype(np.float32)

@@ -99,6 +99,30 @@ def test_the_sensor_noise_is_numpy_s_normal_draw_for_draw():
         assert a.random() == b.random(), sigma
 
 
+def test_the_renderer_s_products_are_the_same_on_one_blas_thread():
+    """The renderer holds NumPy's BLAS to one thread while it renders; its products (a frame's rays times the
+    rotation, the normals times the sun) must not change for it, and the thread count comes back afterwards."""
+    from threadpoolctl import threadpool_info
+
+    from aatrack_core.threads import OneBlasThread
+
+    def blas_threads():
+        return sorted({lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"})
+
+    rng = np.random.default_rng(5)
+    rays = rng.normal(size=(1920 * 1080, 3)).astype(np.float32)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0].astype(np.float32)
+    sun = np.array([0.45, -0.35, 0.82], np.float32)
+    before = blas_threads()
+    want = (rays @ R).tobytes(), (rays @ sun).tobytes()
+    one = OneBlasThread()
+    with one:
+        assert blas_threads() == [1]
+        got = (rays @ R).tobytes(), (rays @ sun).tobytes()
+    assert blas_threads() == before
+    assert got == want
+
+
 def test_vehicles_are_cast_only_where_they_can_be_seen_and_the_image_is_the_same():
     """The renderer casts the vehicles' rays only inside their projected boxes; with cars in view, beside it,
     behind the camera and across its plane, the frame equals the one cast on every pixel, byte for byte."""
