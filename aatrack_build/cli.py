@@ -12,6 +12,7 @@ import typer
 
 from aatrack_core import manifest as mf
 from aatrack_core.errors import AatrackError, ConfigError, StageError
+from aatrack_core.threads import shared_cores_env
 from aatrack_core.ui import console, out
 
 app = typer.Typer(
@@ -94,7 +95,7 @@ def _build_parallel(ms: list[mf.Manifest], until, force, jobs: int, root, log_di
     import subprocess
     import time
 
-    env = {**os.environ, "AATRACK_NO_PROGRESS": "1"}
+    env = {**os.environ, "AATRACK_NO_PROGRESS": "1", **shared_cores_env(jobs, os.environ)}
     todo, running, failed, logs = list(ms), {}, [], []
     if log_dir is not None:
         log_dir.mkdir(parents=True, exist_ok=True)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
+
 from threadpoolctl import ThreadpoolController
 
 
@@ -29,3 +32,22 @@ class OneBlasThread:
     def __exit__(self, *exc):
         self._limit.restore_original_limits()
         self._limit = None
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def shared_cores_env(jobs: int, environ: Mapping[str, str]) -> dict[str, str]:
+    """What the environment of one of ``jobs`` processes sharing this machine's cores adds: OpenBLAS (NumPy's and
+    SciPy's) gets the process's share, cores // jobs threads and at least one, unless the user has set it. More
+    BLAS threads than that only spin: two sequences built side by side on 2 cores (``aatrack build seq0 seq1
+    --jobs 2 --force depth --until tracks``) took 362 s with each process's two BLAS threads and 221 s with one
+    (docs/measurements.md, "BLAS threads of parallel builds")."""
+    if "OPENBLAS_NUM_THREADS" in environ:
+        return {}
+    return {"OPENBLAS_NUM_THREADS": str(max(1, cores() // max(1, jobs)))}
