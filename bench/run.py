@@ -165,6 +165,11 @@ def _stage_masks(layout, names, width: int, height: int, folder: Path) -> Path |
     return folder
 
 
+def _phase_done(who: str, phase: str, seconds: float, frames: int) -> None:
+    """A line on stderr as each SfM phase ends: the exhaustive comparison runs for an hour on 300 frames."""
+    print(f"  {who}: {phase} {seconds:.1f} s ({seconds / frames:.3f} s per frame)", file=sys.stderr, flush=True)
+
+
 def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres, masks: Path | None = None) -> dict:
     import numpy as np
 
@@ -187,16 +192,19 @@ def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres, masks: Pa
             colmap.import_images(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0])
             colmap.extract(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0], 8192, 2, -1)
         t["extract"] = time.perf_counter() - t0
+        _phase_done("ours" if ours else "COLMAP defaults", "extract", t["extract"], len(names))
         t0 = time.perf_counter()
         if ours:
             colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
         else:
             colmap.match_exhaustive(db, 2)
         t["match"] = time.perf_counter() - t0
+        _phase_done("ours" if ours else "COLMAP defaults", "match", t["match"], len(names))
         t0 = time.perf_counter()
         opt = sfm.map_options(cfg, cfg.refine_focal) if ours else colmap.MapOptions(threads=2, defaults=True)
         rec, _ = colmap.largest(colmap.incremental_map(db, image_dir, work / "maps", opt))
         t["map"] = time.perf_counter() - t0
+        _phase_done("ours" if ours else "COLMAP defaults", "map", t["map"], len(names))
     centres = {n: v["centre"] for n, v in (colmap.poses(rec) if rec else {}).items()}
     out = {f"{k}_s_per_frame": round(v / len(names), 4) for k, v in t.items()}
     out["total_s"] = round(sum(t.values()), 2)
