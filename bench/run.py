@@ -149,8 +149,7 @@ def synth_render() -> dict:
             out[f"{w}x{h}_speedup"] = round(med["baseline"] / med["today"], 2)
             out[f"{w}x{h}_byte_identical"] = digests["today"] == digests["baseline"]
     out["note"] = ("Open3D's ray caster on every core, the sensor noise on a second thread, NumPy's BLAS on one; "
-                   "`synth` renders with "
-                   "one process per core (2 here) for long sequences")
+                   "`synth` renders with one process per core (2 here) for long sequences")
     return out
 
 

@@ -115,8 +115,7 @@ def test_the_renderer_s_products_are_the_same_on_one_blas_thread():
     sun = np.array([0.45, -0.35, 0.82], np.float32)
     before = blas_threads()
     want = (rays @ R).tobytes(), (rays @ sun).tobytes()
-    one = OneBlasThread()
-    with one:
+    with OneBlasThread():
         assert blas_threads() == [1]
         got = (rays @ R).tobytes(), (rays @ sun).tobytes()
     assert blas_threads() == before
