@@ -126,26 +126,25 @@ class Config:
     mask_vehicles: bool = True
     """Mask the detection boxes (dilated, see ``vehicle_mask.Margin``) out of feature extraction: vehicles, moving
     or parked, give no features, matches or points."""
-    keyframe_step: int = 1
+    keyframe_step: int = 0
     """Map every this many-th frame incrementally, then register each other frame to the finished model by its
-    absolute pose (``colmap.register_to_model``); 1 maps every frame. With ``quadratic_overlap`` the step must be a
-    power of two (the sequential matcher pairs frames 1, 2, 4, 8, ... apart; keyframes three apart had no
+    absolute pose (``colmap.register_to_model``); 1 maps every frame, 0 (the default) takes the largest power of two
+    that leaves at least ``min_keyframes`` keyframes (``keyframe_step_for``). With ``quadratic_overlap`` the step
+    must be a power of two (the sequential matcher pairs frames 1, 2, 4, 8, ... apart; keyframes three apart had no
     matches). Where the keyframes do not hold (fewer than ``keyframes_min_registered`` of the frames registered),
-    every frame is mapped. ``python -m bench.run sfm_mapping`` (same features and matches, one run, this 2-core
-    machine), every frame -> keyframes 4 apart: seq0's first 300 frames 1.363 -> 0.066 s per frame (20.5x), camera
-    error 0.045 -> 0.025 % of the path; sweep variant 5000 (200 frames) 0.321 -> 0.029 s (11.1x), 0.417 -> 0.165 %.
-    The step 4 was chosen on those two and reported on the 16 sweep variants 5000-5007 and 5100-5107 (5000 among
-    them). Off by default all the same: rebuilt with step 4 the shape held (camera error median 0.215 -> 0.152 %
-    on the tune half, 0.070 -> 0.073 held out) but the metric frame did not: scale misses of the 2 % bar 1 -> 4
-    (5001 +1.2 -> -3.1 %, 5103 -1.9 -> -4.0 %, 5106 -0.2 -> +8.4 %; 5107 missed before), metric camera error misses
-    1 -> 3, ground-normal misses 0 -> 2. The focal length, weakly held by flat ground, is refined from a quarter
-    of the frames and lands elsewhere (5001 -1.3 -> +3.5 % of the truth, 5103 +2.7 -> +5.6 %, 5106 -2.5 ->
-    +2.0 %); a final bundle adjustment with every frame's inliers added did not bring it back (5002: -0.7 ->
-    -4.9 %), nor did the GPS and altitude as pose priors (5001 +3.6 %, 5103 +6.1 %, 5106 -0.7 % with a +3.2 %
-    scale error). Triangulating every frame's matches into the keyframe model and adjusting the whole brought the
-    focal length back (5001 -0.35 %, 5600 +1.19 %) but not the speed where it is needed (seq0: 717 s against 795 s
-    for every frame), and its low-parallax points spoilt two hovers' scale (5006 -0.6 -> +18.9 %): tried, not kept
-    (docs/measurements.md, "Keyframes in SfM")."""
+    every frame is mapped. Incremental mapping's cost grows faster than the frame count (seq0's points are seen in
+    110 frames on average, and COLMAP's bookkeeping walks every observation): seq0 (887 frames), step 4, on its
+    build's cached matches, mapping 759 s -> 55 s and 12 s to register the other 665 frames, camera error 0.019 %
+    of the path, focal length +0.10 % off the truth (every frame: +0.12 %; docs/measurements.md, "Keyframes in
+    SfM")."""
+    min_keyframes: int = 200
+    """... the fewest keyframes ``keyframe_step = 0`` maps. The focal length is refined from the mapped frames
+    alone, and flat ground holds it weakly: mapped from 50 keyframes of the sweep's 200-frame variants (step 4) it
+    landed elsewhere (against the truth, every frame -> keyframes: 5001 -1.3 -> +3.5 %, 5103 +2.7 -> +5.6 %, 5106
+    -2.5 -> +2.0 %, 5000 +0.7 -> +2.6 %), and scale misses of the 2 % bar went 1 -> 4 of 16; a final bundle
+    adjustment with every other frame's inliers added or the GPS as pose priors did not bring it back. 200 is the
+    count the sweep's variants are built and checked with (every frame of 200), so the keyframes of a longer
+    sequence are mapped as those are; a sequence shorter than twice that maps every frame, as before."""
     keyframes_min_registered: float = 0.98
     """... the check's bar on the registered fraction."""
     seed: int = 0
@@ -203,10 +202,11 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if len(names) < 3:
         raise StageError(f"{layout.frames}: {len(names)} frame(s) is too short to reconstruct (need at least 3)")
 
-    step = cfg.keyframe_step
+    step = keyframe_step_for(cfg, len(names))
     if step < 1 or (cfg.quadratic_overlap and step & (step - 1)):
         raise StageError(f"keyframe_step = {step}: must be a power of two with quadratic_overlap (frames are matched "
-                         f"1, 2, 4, ... apart, so other keyframes would share no matches), and at least 1")
+                         f"1, 2, 4, ... apart, so other keyframes would share no matches), at least 1, or 0 to choose "
+                         f"it from the frame count")
     work = layout.work("sfm")
     remove(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -235,7 +235,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                     return _map(cfg, db, image_dir, work / "maps", subset, len(names), False), 100 * change
             return models, None
 
-        keys = keyframes(names, cfg.keyframe_step)
+        keys = keyframes(names, step)
+        if step > 1:
+            info(f"  sfm: mapping {len(keys)} keyframes ({step} frames apart), then registering the other "
+                 f"{len(names) - len(keys)} by absolute pose")
         models, rejected = map_with_prior(keys)
         rec, others = colmap.largest(models)
         timing["map_s"] = time.time() - t0
@@ -279,7 +282,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
         "horizon_tilt_rms_deg": horizon_tilt(ps), "pose_priors": n_priors,
-        "keyframes": len(keys), "registered_by_absolute_pose": len(extra),
+        "keyframe_step": step if len(keys) < len(names) else 1, "keyframes": len(keys),
+        "registered_by_absolute_pose": len(extra),
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
     reused = timing.pop("reused", [])
@@ -439,6 +443,19 @@ def _digest(obj) -> str:
     import hashlib
 
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def keyframe_step_for(cfg: Config, n: int) -> int:
+    """The keyframe spacing for ``n`` frames: ``cfg.keyframe_step`` when set (>= 1), else the largest power of two
+    that leaves at least ``cfg.min_keyframes`` keyframes and that the matcher pairs (frames ``2 ** (overlap - 1)``
+    apart with ``quadratic_overlap``, ``overlap`` apart without)."""
+    if cfg.keyframe_step != 0:
+        return cfg.keyframe_step
+    farthest = 2 ** (cfg.overlap - 1) if cfg.quadratic_overlap else cfg.overlap
+    step = 1
+    while 2 * step <= farthest and -(-n // (2 * step)) >= cfg.min_keyframes:
+        step *= 2
+    return step
 
 
 def keyframes(names: list[str], step: int) -> list[str]:

@@ -255,33 +255,30 @@ def _sim3_error_pct(names, centres: dict, truth) -> tuple[float, float]:
     return float(reg.mean()), 100 * float(np.sqrt(np.mean(np.sum((s * S @ R.T + t - T) ** 2, 1)))) / path
 
 
-KEYFRAME_STEP = 4
-"""The keyframe spacing ``sfm_mapping`` measures against mapping every frame (``sfm.Config.keyframe_step``)."""
-
-
 @bench
 def sfm_mapping() -> dict:
-    """Mapping every frame (``keyframe_step = 1``, the default) against keyframes ``KEYFRAME_STEP`` apart and the
-    rest registered by absolute pose, side by side on the same features and matches of
-    the first BENCH_MAP_FRAMES (default 300) frames of seq0 and of the first sweep variant (sweep_5000, all 200; its
-    manifest is written with ``aatrack sweep``'s defaults and the variant generated when the build has none):
-    seconds per frame, registered fraction, camera error against the truth; ``map_speedup`` is the ratio of the
-    seconds per frame, the worse of the two sequences. COLMAP's defaults with exhaustive matching are timed by
-    ``sfm_vs_exhaustive`` (on fewer frames: exhaustive matching of 300 would take hours here)."""
+    """Mapping every frame (``keyframe_step = 1``, the configuration before keyframes) against the stage's default
+    (``keyframe_step = 0``: keyframes as far apart as leaves ``min_keyframes`` of them, the rest registered by
+    absolute pose), side by side on the same features and matches of the first BENCH_MAP_FRAMES frames (default:
+    all) of seq0 and of the first sweep variant (sweep_5000, all 200; its manifest is written with ``aatrack
+    sweep``'s defaults and the variant generated when the build has none): seconds per frame, registered fraction,
+    camera error against the truth, the focal length's error. ``map_speedup`` is the ratio of the seconds per frame,
+    the worse of the two sequences; a sequence short enough to map every frame by default has 1.0. COLMAP's
+    defaults with exhaustive matching are timed by ``sfm_vs_exhaustive`` (on fewer frames: exhaustive matching of
+    300 would take hours here)."""
     import dataclasses
+    import os
 
     import numpy as np
 
-    from aatrack_build import colmap, sfm
+    from aatrack_build import colmap, sfm, sweep
     from aatrack_build.pipeline import Pipeline
     from aatrack_core import manifest as mf
     from aatrack_core import schema
 
-    n_max = int(__import__("os").environ.get("BENCH_MAP_FRAMES", "300"))
+    n_max = int(os.environ.get("BENCH_MAP_FRAMES", "0")) or None
     root = Path(__file__).resolve().parent.parent / "build"
     out = {}
-    from aatrack_build import sweep
-
     for seq in ("seq0", "sweep_5000"):
         if seq != "seq0" and not (root / "sweep" / "manifests" / f"{seq}.toml").exists():
             sweep.write_manifests(root / "sweep" / "manifests", [5000], 200, 640, 360)  # `aatrack sweep`'s defaults
@@ -291,6 +288,7 @@ def sfm_mapping() -> dict:
         frames = schema.read_parquet(p.layout.frames, "frames").to_pydict()
         names = frames["image_name"][:n_max]
         truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])[:len(names)]
+        fx = json.loads((p.layout.truth / "camera.json").read_text())["fx"]
         cfg = p.config("sfm")
         W, H = frames["width"][0], frames["height"][0]
         hfov, _ = sfm.focal_prior(cfg, p.layout, W, H)
@@ -306,7 +304,11 @@ def sfm_mapping() -> dict:
             t0 = time.perf_counter()
             colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
             row["match_s_per_frame"] = round((time.perf_counter() - t0) / len(names), 4)
-            for label, step in (("every_frame", 1), ("keyframes", KEYFRAME_STEP)):
+            default_step = sfm.keyframe_step_for(cfg, len(names))
+            for label, step in (("every_frame", 1), ("default", default_step)):
+                if label == "default" and step == 1:
+                    row[label] = row["every_frame"]
+                    break
                 c = dataclasses.replace(cfg, keyframe_step=step)
                 t0 = time.perf_counter()
                 keys = sfm.keyframes(names, step)
@@ -318,14 +320,16 @@ def sfm_mapping() -> dict:
                         db, rec, [n for n in names if n not in centres], c.seed).items()})
                 dt = time.perf_counter() - t0
                 frac, err = _sim3_error_pct(names, centres, truth)
+                focal = float(next(iter(rec.cameras.values())).params[0])
                 row[label] = {"keyframe_step": step, "map_s_per_frame": round(dt / len(names), 4),
-                              "registered_fraction": round(frac, 4), "camera_error_sim3_pct_of_path": round(err, 4)}
-        row["map_speedup"] = round(row["every_frame"]["map_s_per_frame"] / row["keyframes"]["map_s_per_frame"], 2)
+                              "registered_fraction": round(frac, 4), "camera_error_sim3_pct_of_path": round(err, 4),
+                              "focal_error_pct": round(100 * (focal / fx - 1), 3)}
+                print(f"  {seq} {label}: mapped in {dt:.1f} s, camera error {err:.3f} % of the path", flush=True)
+        row["map_speedup"] = round(row["every_frame"]["map_s_per_frame"] / row["default"]["map_s_per_frame"], 2)
         out[seq] = row
     out["map_speedup"] = min(out[s]["map_speedup"] for s in ("seq0", "sweep_5000"))
-    out["default_keyframe_step"] = step = sfm.Config().keyframe_step
-    out["note"] = (f"map_speedup is that of keyframes {KEYFRAME_STEP} apart over mapping every frame; the stage's "
-                   f"default keyframe_step is {step}")
+    out["note"] = ("the default maps keyframes where a sequence has at least twice min_keyframes frames "
+                   f"({sfm.Config().min_keyframes}); shorter ones map every frame, as before, at 1.0x")
     return out
 
 

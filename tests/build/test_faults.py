@@ -241,6 +241,22 @@ def test_pose_priors_put_the_model_in_the_flight_log_s_metres(tiny_build, tmp_pa
     assert float(np.sqrt(np.mean(np.sum((C0 - P) ** 2, 1)))) > 5 * rms
 
 
+def test_the_default_keyframe_step_follows_the_frame_count():
+    """``keyframe_step = 0`` takes the largest power of two that leaves ``min_keyframes`` keyframes and that the
+    matcher pairs; a step the manifest sets is kept as it is (and checked by the stage)."""
+    from aatrack_build.sfm import Config, keyframe_step_for
+
+    c = Config()
+    assert c.keyframe_step == 0 and c.min_keyframes == 200
+    ns = (3, 40, 200, 398, 399, 512, 796, 797, 887, 5000)
+    assert [keyframe_step_for(c, n) for n in ns] == [1, 1, 1, 1, 2, 2, 2, 4, 4, 16]
+    assert keyframe_step_for(Config(quadratic_overlap=False), 5000) == 8  # the next 8 frames are matched
+    assert keyframe_step_for(Config(overlap=3), 5000) == 4  # pairs lie 1, 2 and 4 frames apart
+    assert keyframe_step_for(Config(min_keyframes=10), 40) == 4
+    assert keyframe_step_for(Config(keyframe_step=1), 887) == 1
+    assert keyframe_step_for(Config(keyframe_step=-2), 887) == -2
+
+
 def test_keyframes_map_a_quarter_and_register_the_rest_by_absolute_pose(tiny_build, tmp_path):
     """With ``keyframe_step = 4`` the model holds every fourth frame; the other frames are registered to it by
     their absolute poses, in the poses only, the last one (matched to no keyframe) through frames registered
@@ -272,3 +288,5 @@ def test_keyframes_map_a_quarter_and_register_the_rest_by_absolute_pose(tiny_bui
     assert err <= 0.5
     with pytest.raises(StageError, match="power of two"):
         _sfm_with(tiny_build, tmp_path, {"keyframe_step": 3})
+    with pytest.raises(StageError, match="at least 1, or 0"):
+        _sfm_with(tiny_build, tmp_path, {"keyframe_step": -1})
