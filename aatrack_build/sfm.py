@@ -1,8 +1,14 @@
 """Stage ``sfm``: pycolmap structure from motion on the sequence's frames.
 
 CPU SIFT with one shared camera (a focal-length prior from the camera's field
-of view), sequential matching in frame order, incremental mapping; the largest
-model is kept and the others are reported. Outputs: the sparse model in
+of view), sequential matching in frame order, incremental mapping of keyframes
+(every frame of a sequence under 400 frames; ``Config.keyframe_step``) with the
+other frames registered by absolute pose; the largest model is kept and the
+others are reported. Global SfM (``pycolmap.global_mapping``) was measured and
+not kept: on seq0 it mapped in 173 s against incremental mapping's 759 s only
+while it drops tracks seen in more than 100 frames, and that broke an orbit of
+the sweep (camera error 0.39 -> 1.91 % of the path); with those tracks kept its
+global positioning of seq0 ran past 6.7 minutes (docs/measurements.md). Outputs: the sparse model in
 COLMAP's binary files (``sfm/model/``), ``sfm/poses_sfm.parquet`` and
 ``sfm/report.json``; COLMAP's own log goes to ``sfm/log/`` and wall times per phase to ``sfm/timing.json``
 (neither is a checksummed output: they differ from run to run). Features and
