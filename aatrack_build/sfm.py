@@ -89,7 +89,12 @@ class Config:
     -> +0.53 % off the truth); not kept. The sweep's 640x360 frames hold fewer than 800 features anyway (5001 and
     5005 gave the same points under either cap), so the cap binds on the larger frames only."""
     first_octave: int = 0
-    """SIFT's first octave; COLMAP's default -1 doubles the image first (about 3x slower, for small images)."""
+    """SIFT's first octave; COLMAP's default -1 doubles the image first (about 3x slower, for small images). The
+    other way, extraction on a downscaled image (COLMAP's ``max_image_size`` 640, the keypoints scaled back) was
+    measured and not kept: seq0's first 300 frames (960x540, one run each, a throwaway script with the stage's
+    masks and options) extracted in 19.3 instead of 30.3 s, matched in 18.2 instead of 39.3 s and mapped in 37.0
+    instead of 111.1 s, but with 2,772 instead of 6,308 points, camera error 0.042 instead of 0.030 % of the path
+    and the focal length +0.80 instead of +0.36 % off the truth."""
     overlap: int = 8
     """Sequential matching: each frame is matched with the next `overlap` frames ..."""
     quadratic_overlap: bool = True
