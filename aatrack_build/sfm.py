@@ -8,8 +8,9 @@ others are reported. Global SfM (``pycolmap.global_mapping``) was measured and
 not kept: on seq0 it mapped in 173 s against incremental mapping's 759 s only
 while it drops tracks seen in more than 100 frames, and that broke an orbit of
 the sweep (camera error 0.39 -> 1.91 % of the path); with those tracks kept its
-global positioning of seq0 ran past 6.7 minutes (docs/measurements.md). Outputs: the sparse model in
-COLMAP's binary files (``sfm/model/``), ``sfm/poses_sfm.parquet`` and
+global positioning of seq0 ran past 6.7 minutes (docs/measurements.md).
+
+Outputs: the sparse model in COLMAP's binary files (``sfm/model/``), ``sfm/poses_sfm.parquet`` and
 ``sfm/report.json``; COLMAP's own log goes to ``sfm/log/`` and wall times per phase to ``sfm/timing.json``
 (neither is a checksummed output: they differ from run to run). Features and
 matches are kept in ``.cache/sfm/`` keyed by the settings they depend on
@@ -144,10 +145,10 @@ class Config:
     must be a power of two (the sequential matcher pairs frames 1, 2, 4, 8, ... apart; keyframes three apart had no
     matches). Where the keyframes do not hold (fewer than ``keyframes_min_registered`` of the frames registered),
     every frame is mapped. Incremental mapping's cost grows faster than the frame count (seq0's points are seen in
-    110 frames on average, and COLMAP's bookkeeping walks every observation): seq0 (887 frames), step 4, on its
-    build's cached matches, mapping 759 s -> 55 s and 12 s to register the other 665 frames, camera error 0.019 %
-    of the path, focal length +0.10 % off the truth (every frame: +0.12 %; docs/measurements.md, "Keyframes in
-    SfM")."""
+    110 frames on average, and COLMAP's bookkeeping walks every observation). ``python -m bench.run sfm_mapping``
+    (all 887 frames of seq0, same features and matches, side by side), every frame -> step 4: 1.049 -> 0.100 s
+    per frame with the registration (10.5x), camera error 0.0175 -> 0.0190 % of the path, focal length +0.13 ->
+    +0.10 % off the truth (docs/measurements.md, "Keyframes in SfM")."""
     min_keyframes: int = 200
     """... the fewest keyframes ``keyframe_step = 0`` maps. The focal length is refined from the mapped frames
     alone, and flat ground holds it weakly: mapped from 50 keyframes of the sweep's 200-frame variants (step 4) it

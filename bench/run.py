@@ -304,11 +304,8 @@ def sfm_mapping() -> dict:
             t0 = time.perf_counter()
             colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
             row["match_s_per_frame"] = round((time.perf_counter() - t0) / len(names), 4)
-            default_step = sfm.keyframe_step_for(cfg, len(names))
-            for label, step in (("every_frame", 1), ("default", default_step)):
-                if label == "default" and step == 1:
-                    row[label] = row["every_frame"]
-                    break
+
+            def mapped(label: str, step: int) -> dict:
                 c = dataclasses.replace(cfg, keyframe_step=step)
                 t0 = time.perf_counter()
                 keys = sfm.keyframes(names, step)
@@ -319,12 +316,16 @@ def sfm_mapping() -> dict:
                     centres.update({k: v["centre"] for k, v in colmap.register_to_model(
                         db, rec, [n for n in names if n not in centres], c.seed).items()})
                 dt = time.perf_counter() - t0
+                _phase_done(seq, f"map ({label})", dt, len(names))
                 frac, err = _sim3_error_pct(names, centres, truth)
                 focal = float(next(iter(rec.cameras.values())).params[0])
-                row[label] = {"keyframe_step": step, "map_s_per_frame": round(dt / len(names), 4),
-                              "registered_fraction": round(frac, 4), "camera_error_sim3_pct_of_path": round(err, 4),
-                              "focal_error_pct": round(100 * (focal / fx - 1), 3)}
-                print(f"  {seq} {label}: mapped in {dt:.1f} s, camera error {err:.3f} % of the path", flush=True)
+                return {"keyframe_step": step, "map_s_per_frame": round(dt / len(names), 4),
+                        "registered_fraction": round(frac, 4), "camera_error_sim3_pct_of_path": round(err, 4),
+                        "focal_error_pct": round(100 * (focal / fx - 1), 3)}
+
+            row["every_frame"] = mapped("every_frame", 1)
+            step = sfm.keyframe_step_for(cfg, len(names))
+            row["default"] = mapped("default", step) if step > 1 else row["every_frame"]
         row["map_speedup"] = round(row["every_frame"]["map_s_per_frame"] / row["default"]["map_s_per_frame"], 2)
         out[seq] = row
     out["map_speedup"] = min(out[s]["map_speedup"] for s in ("seq0", "sweep_5000"))
