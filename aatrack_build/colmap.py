@@ -118,6 +118,30 @@ def match_sequential(db: Path, overlap: int, threads: int, quadratic: bool = Fal
                               device=pycolmap.Device.cpu)
 
 
+def match_pairs(db: Path, pairs: list[tuple[str, str]], threads: int) -> None:
+    """Match and verify these image pairs (by name), no others; pairs the database has matched already are kept."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(dir=Path(db).parent) as d:
+        lst = Path(d) / "pairs.txt"
+        lst.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        mo = pycolmap.FeatureMatchingOptions()
+        mo.num_threads = threads
+        mo.use_gpu = False
+        po = pycolmap.ImportedPairingOptions()
+        po.match_list_path = str(lst)
+        pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, verification_options=_verification(),
+                                   device=pycolmap.Device.cpu)
+
+
+def matched_pairs(db: Path) -> set[tuple[str, str]]:
+    """The image pairs (by name, in image id order) the database holds matches for."""
+    with pycolmap.Database.open(str(db)) as d:
+        name = {im.image_id: im.name for im in d.read_all_images()}
+        ids, _ = d.read_num_matches()
+    return {tuple(name[i] for i in pycolmap.pair_id_to_image_pair(int(p))) for p in ids}
+
+
 def _verification() -> pycolmap.TwoViewGeometryOptions:
     """Geometric verification with a fixed RANSAC seed: each pair's result no longer depends on which thread ran it."""
     v = pycolmap.TwoViewGeometryOptions()

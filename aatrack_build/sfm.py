@@ -1,10 +1,10 @@
 """Stage ``sfm``: pycolmap structure from motion on the sequence's frames.
 
 CPU SIFT with one shared camera (a focal-length prior from the camera's field
-of view), sequential matching in frame order, incremental mapping of keyframes
-(every frame of a sequence under 400 frames; ``Config.keyframe_step``) with the
-other frames registered by absolute pose; the largest model is kept and the
-others are reported. Global SfM (``pycolmap.global_mapping``) was measured and
+of view), sequential pairs in frame order (only those the keyframes use,
+``match_plan``), incremental mapping of keyframes (every frame of a sequence
+under 400 frames; ``Config.keyframe_step``) with the other frames registered by
+absolute pose; the largest model is kept and the others are reported. Global SfM (``pycolmap.global_mapping``) was measured and
 not kept: on seq0 it mapped in 173 s against incremental mapping's 759 s only
 while it drops tracks seen in more than 100 frames, and that broke an orbit of
 the sweep (camera error 0.39 -> 1.91 % of the path); with those tracks kept its
@@ -13,8 +13,8 @@ global positioning of seq0 ran past 6.7 minutes (docs/measurements.md).
 Outputs: the sparse model in COLMAP's binary files (``sfm/model/``), ``sfm/poses_sfm.parquet`` and
 ``sfm/report.json``; COLMAP's own log goes to ``sfm/log/`` and wall times per phase to ``sfm/timing.json``
 (neither is a checksummed output: they differ from run to run). Features and
-matches are kept in ``.cache/sfm/`` keyed by the settings they depend on
-(``FEATURE_KEYS``, ``MATCH_KEYS``), so a change of camera model, focal prior or
+matches are kept in ``.cache/sfm/`` keyed by what they depend on
+(``FEATURE_KEYS``; the matched pairs), so a change of camera model, focal prior or
 mapper option maps again on them; a killed run resumes after the last finished
 phase (features, matches).
 """
@@ -103,7 +103,12 @@ class Config:
     the next `overlap`: seen in a database of 200 frames, whose pairs lie 1, 2, 4, ..., 128 frames apart). The
     far pairs bridge weak frames and close small loops."""
     threads: int = 2
-    """Threads for feature extraction and matching."""
+    """Threads for feature extraction."""
+    match_threads: int = 1
+    """Threads for matching. pycolmap 4.2.1's CPU matcher on two threads gives a few pairs a wrong match set at
+    random: seq0's 6,841 sequential pairs matched twice on the same features differed in 26 pairs (frames 123-124
+    had 61 raw matches in one run, 1,197 in the other). On one thread two runs of 2,155 pairs gave the same bytes, in
+    55 and 56 s against 49 s on two threads (the matcher uses the second core on one thread as well)."""
     map_threads: int = 1
     """Threads for mapping. Bundle adjustment of the sizes met here is single-threaded in COLMAP anyway, and one
     thread makes the model bit-for-bit reproducible (two gave different bytes on tiny, 12 % faster on seq1)."""
@@ -223,7 +228,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     remove(work)
     work.mkdir(parents=True, exist_ok=True)
     log = work / "log"
-    db, timing = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log)
+    plan = match_plan(cfg, names, step)
+    db, timing = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan)
     hfov, hfov_source = focal_prior(cfg, layout, W, H)
 
     with colmap.log_to(log):
@@ -264,6 +270,12 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             if rec.num_reg_images() + len(extra) < cfg.keyframes_min_registered * len(names):
                 info(f"  sfm: {rec.num_reg_images()} of {len(keys)} keyframes and {len(extra)} of the {len(rest)} other "
                      f"frames registered: mapping every frame")
+                plan = plan | match_plan(cfg, names, 1)
+                db, more = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan, base=db)
+                timing["match_s"] = timing.get("match_s", 0.0) + more.get("match_s", 0.0)
+                colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H, hfov))
+                colmap.set_pose_priors(db, _prior_positions(frames) if cfg.pose_priors else {},
+                                       np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m]))
                 t0 = time.time()
                 keys, extra = names, {}
                 models, rejected = map_with_prior(keys)
@@ -295,7 +307,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
         "horizon_tilt_rms_deg": horizon_tilt(ps), "pose_priors": n_priors,
         "keyframe_step": step if len(keys) < len(names) else 1, "keyframes": len(keys),
-        "registered_by_absolute_pose": len(extra),
+        "registered_by_absolute_pose": len(extra), "matched_pairs": len(plan),
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
     reused = timing.pop("reused", [])
@@ -340,8 +352,6 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
 FEATURE_KEYS = ("max_features", "first_octave", "mask_vehicles")
 """The settings features depend on; a change of any other setting reuses them (as hloc keys its features)."""
-MATCH_KEYS = ("overlap", "quadratic_overlap")
-"""The settings matches depend on, besides the features'."""
 CACHE_KEEP = 2
 """Feature and match databases kept per sequence (the newest by use): two lets a user switch between two settings
 of one option without extracting again; a database of seq0 (887 frames) takes about 200 MB."""
@@ -356,14 +366,38 @@ def write_masks(layout: Layout, names: list[str], width: int, height: int, folde
     return vehicle_mask.write_masks(folder, names, boxes, width, height)
 
 
+def match_plan(cfg: Config, names: list[str], step: int) -> set[tuple[str, str]]:
+    """The frame pairs the stage matches, by name, earlier frame first.
+
+    Every frame is paired with the frames ``overlap`` apart (1, 2, 4, ..., 2^(overlap - 1) with
+    ``quadratic_overlap``, as pycolmap's sequential matcher pairs them). With keyframes (``step`` > 1) only the
+    pairs the mapping and the registration use are matched: those with a keyframe in them, and each other frame with
+    the keyframes before and after it, so it has two to take its 2D-3D correspondences from. The pairs of two
+    non-keyframes are matched only when every frame has to be mapped after all (``run``). seq0 (887 frames, step
+    4) matches 2,597 of its 6,841 sequential pairs, seq1 (512, step 2) 2,176 of 3,841; rebuilt from the SfM stage
+    on the same features, seq0's model came out byte for byte the same, and every check figure of both moved by
+    less than 0.0003 (camera error 0.01908 -> 0.01905 % of the path) but occlusion F1, 0.9035 -> 0.9004 and
+    0.9065 -> 0.9019 (docs/measurements.md, "Matching only the pairs the keyframes use")."""
+    n = len(names)
+    offsets = [2 ** j for j in range(cfg.overlap)] if cfg.quadratic_overlap else range(1, cfg.overlap + 1)
+    pairs = {(a, a + o) for a in range(n) for o in offsets if a + o < n}
+    if step > 1:
+        pairs = {(a, b) for a, b in pairs if a % step == 0 or b % step == 0}
+        pairs |= {(f - f % step, f) for f in range(n) if f % step}
+        pairs |= {(f, f - f % step + step) for f in range(n) if f % step and f - f % step + step < n}
+    return {(names[a], names[b]) for a, b in pairs}
+
+
 def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: list[str], W: int, H: int,
-                          work: Path, log: Path) -> tuple[Path, dict]:
+                          work: Path, log: Path, pairs: set[tuple[str, str]], base: Path | None = None
+                          ) -> tuple[Path, dict]:
     """The matched database for these frames and settings, from the stage's cache when one was made before.
 
     Features are keyed by the frames' pixels, the detection boxes (they make the masks) and ``FEATURE_KEYS``; matches by the
-    features' key and ``MATCH_KEYS``. A killed run resumes from the last database finished: each is written under
-    a temporary name and renamed when complete. Returns the database and the phases' times (``reused`` lists the
-    phases taken from the cache)."""
+    features' key and the matched ``pairs``, which are matched on a copy of ``base`` (a matched database of the same
+    features) when given, so the pairs it holds are not matched again. A killed run resumes from the last database
+    finished: each is written under a temporary name and renamed when complete. Returns the database and the phases'
+    times (``reused`` lists the phases taken from the cache)."""
     from . import colmap
 
     from . import vehicle_mask
@@ -375,7 +409,7 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
                     "boxes": vehicle_mask.boxes_digest(layout.detections) if cfg.mask_vehicles else None,
                     "code": code_version(vehicle_mask) if cfg.mask_vehicles else None,
                     **{k: c[k] for k in FEATURE_KEYS}})
-    mkey = _digest({"features": fkey, **{k: c[k] for k in MATCH_KEYS}})
+    mkey = _digest({"features": fkey, "pairs": sorted(pairs)})
     cache = layout.cache("sfm")
     cache.mkdir(parents=True, exist_ok=True)
     fdb, mdb = cache / f"features-{fkey}.db", cache / f"matches-{fkey}-{mkey}.db"
@@ -410,10 +444,12 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
             t0 = time.time()
             tmp = cache / f".matches-{fkey}-{mkey}.db.tmp"
             _remove_db(tmp)  # a killed run's database and its journal: SQLite would replay that journal on the copy
-            shutil.copyfile(fdb, tmp)
-            colmap.clear_matches(tmp)
-            info("  sfm: sequential matching ...")
-            colmap.match_sequential(tmp, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
+            shutil.copyfile(base or fdb, tmp)
+            if base is None:
+                colmap.clear_matches(tmp)
+            todo = sorted(pairs - colmap.matched_pairs(tmp))
+            info(f"  sfm: matching {len(todo)} frame pairs ...")
+            colmap.match_pairs(tmp, todo, cfg.match_threads)
             timing["match_s"] = time.time() - t0
             tmp.replace(mdb)
         else:

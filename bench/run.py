@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import platform
+import shutil
 import statistics
 import sys
 import tempfile
@@ -257,13 +258,15 @@ def _sim3_error_pct(names, centres: dict, truth) -> tuple[float, float]:
 
 @bench
 def sfm_mapping() -> dict:
-    """Mapping every frame (``keyframe_step = 1``, the configuration before keyframes) against the stage's default
-    (``keyframe_step = 0``: keyframes as far apart as leaves ``min_keyframes`` of them, the rest registered by
-    absolute pose), side by side on the same features and matches of the first BENCH_MAP_FRAMES frames (default:
-    all) of seq0 and of the first sweep variant (sweep_5000, all 200; its manifest is written with ``aatrack
-    sweep``'s defaults and the variant generated when the build has none): seconds per frame, registered fraction,
-    camera error against the truth, the focal length's error. ``map_speedup`` is the ratio of the seconds per frame,
-    the worse of the two sequences; a sequence short enough to map every frame by default has 1.0. COLMAP's
+    """Matching and mapping every frame (``keyframe_step = 1``: every sequential pair matched, every frame mapped,
+    the configuration before keyframes) against the stage's default (``keyframe_step = 0``: keyframes as far apart
+    as leaves ``min_keyframes`` of them, only the pairs ``sfm.match_plan`` gives them matched, the rest registered
+    by absolute pose), side by side on the same features of the first BENCH_MAP_FRAMES frames (default: all) of
+    seq0 and of the first sweep variant (sweep_5000, all 200; its manifest is written with ``aatrack sweep``'s
+    defaults and the variant generated when the build has none): seconds per frame by phase, pairs matched,
+    registered fraction, camera error against the truth, the focal length's error. ``map_speedup`` is the ratio of
+    the mapping's seconds per frame and ``sfm_speedup`` that of extraction, matching and mapping together, each the
+    worse of the two sequences; a sequence short enough to map every frame by default has 1.0. COLMAP's
     defaults with exhaustive matching are timed by ``sfm_vs_exhaustive`` (on fewer frames: exhaustive matching of
     300 would take hours here)."""
     import dataclasses
@@ -295,18 +298,23 @@ def sfm_mapping() -> dict:
         params = sfm.camera_params(cfg, W, H, hfov)
         row = {"frames": len(names)}
         with tempfile.TemporaryDirectory() as d, colmap.log_to(Path(d) / "log"):
-            db = Path(d) / "database.db"
+            features = Path(d) / "features.db"
             t0 = time.perf_counter()
-            colmap.import_images(db, p.layout.images, names, cfg.camera_model, params)
-            colmap.extract(db, p.layout.images, names, cfg.camera_model, params, cfg.max_features, cfg.threads,
+            colmap.import_images(features, p.layout.images, names, cfg.camera_model, params)
+            colmap.extract(features, p.layout.images, names, cfg.camera_model, params, cfg.max_features, cfg.threads,
                            cfg.first_octave, mask_dir=_stage_masks(p.layout, names, W, H, Path(d) / "masks"))
-            row["extract_s_per_frame"] = round((time.perf_counter() - t0) / len(names), 4)
-            t0 = time.perf_counter()
-            colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
-            row["match_s_per_frame"] = round((time.perf_counter() - t0) / len(names), 4)
+            extract = time.perf_counter() - t0
+            row["extract_s_per_frame"] = round(extract / len(names), 4)
 
             def mapped(label: str, step: int) -> dict:
                 c = dataclasses.replace(cfg, keyframe_step=step)
+                db = Path(d) / f"{label}.db"
+                shutil.copyfile(features, db)
+                plan = sorted(sfm.match_plan(c, names, step))
+                t0 = time.perf_counter()
+                colmap.match_pairs(db, plan, c.match_threads)
+                match = time.perf_counter() - t0
+                _phase_done(seq, f"match ({label}, {len(plan)} pairs)", match, len(names))
                 t0 = time.perf_counter()
                 keys = sfm.keyframes(names, step)
                 rec, _ = colmap.largest(sfm._map(c, db, p.layout.images, Path(d) / label, keys, len(names),
@@ -319,16 +327,20 @@ def sfm_mapping() -> dict:
                 _phase_done(seq, f"map ({label})", dt, len(names))
                 frac, err = _sim3_error_pct(names, centres, truth)
                 focal = float(next(iter(rec.cameras.values())).params[0])
-                return {"keyframe_step": step, "map_s_per_frame": round(dt / len(names), 4),
+                return {"keyframe_step": step, "pairs": len(plan), "match_s_per_frame": round(match / len(names), 4),
+                        "map_s_per_frame": round(dt / len(names), 4),
+                        "sfm_s_per_frame": round((extract + match + dt) / len(names), 4),
                         "registered_fraction": round(frac, 4), "camera_error_sim3_pct_of_path": round(err, 4),
                         "focal_error_pct": round(100 * (focal / fx - 1), 3)}
 
             row["every_frame"] = mapped("every_frame", 1)
             step = sfm.keyframe_step_for(cfg, len(names))
             row["default"] = mapped("default", step) if step > 1 else row["every_frame"]
-        row["map_speedup"] = round(row["every_frame"]["map_s_per_frame"] / row["default"]["map_s_per_frame"], 2)
+        for k in ("map", "sfm"):
+            row[f"{k}_speedup"] = round(row["every_frame"][f"{k}_s_per_frame"] / row["default"][f"{k}_s_per_frame"], 2)
         out[seq] = row
-    out["map_speedup"] = min(out[s]["map_speedup"] for s in ("seq0", "sweep_5000"))
+    for k in ("map", "sfm"):
+        out[f"{k}_speedup"] = min(out[s][f"{k}_speedup"] for s in ("seq0", "sweep_5000"))
     out["note"] = ("the default maps keyframes where a sequence has at least twice min_keyframes frames "
                    f"({sfm.Config().min_keyframes}); shorter ones map every frame, as before, at 1.0x")
     return out

@@ -160,7 +160,9 @@ def test_a_mapper_or_camera_change_reuses_features_and_matches(tiny_build, tmp_p
     poses = schema.read_parquet(lay.sfm / "poses_sfm.parquet", "poses").to_pydict()
     assert cam["model"] == "OPENCV" and len(cam["params"]) == 8
     assert [poses[k][0] for k in ("fx", "fy", "cx", "cy")] == pytest.approx(cam["params"][:4])
-    assert build({"overlap": 6})["reused_from_cache"] == ["extract"]
+    # matches are keyed by the pairs: on 40 frames an overlap of 7 pairs what 8 does (1, 2, ..., 32 apart), 4 does not
+    assert build({"overlap": 7})["reused_from_cache"] == ["extract", "match"]
+    assert build({"overlap": 4})["reused_from_cache"] == ["extract"]
     got = build({"max_features": 1200})
     assert got["reused_from_cache"] == [] and got["timing_s"]["extract_s"] > 0
     # the newest two of each kind are kept
@@ -257,10 +259,33 @@ def test_the_default_keyframe_step_follows_the_frame_count():
     assert keyframe_step_for(Config(keyframe_step=-2), 887) == -2
 
 
+def test_the_match_plan_of_every_frame_is_pycolmap_s_sequential_pairs(tiny_build, tmp_path):
+    """Without keyframes the stage matches the pairs pycolmap's sequential matcher makes (here on tiny's features,
+    quadratic and plain overlap); with keyframes, each pair of those that has a keyframe in it, and each other frame
+    with the keyframes on either side, and no pair of two other frames."""
+    from aatrack_build import colmap
+    from aatrack_build.sfm import Config, match_plan
+
+    fdb = next(tiny_build.layout.cache("sfm").glob("features-*.db"))
+    names = colmap.image_names_in_db(fdb)
+    for overlap, quadratic in ((4, True), (3, False)):
+        db = tmp_path / f"{overlap}-{quadratic}.db"
+        shutil.copyfile(fdb, db)
+        colmap.match_sequential(db, overlap, 1, quadratic)
+        assert colmap.matched_pairs(db) == match_plan(Config(overlap=overlap, quadratic_overlap=quadratic), names, 1)
+    every, keyed = match_plan(Config(), names, 1), match_plan(Config(), names, 4)
+    key = set(names[::4])
+    assert {p for p in every if key & set(p)} <= keyed and all(key & set(p) for p in keyed)
+    for i, n in enumerate(names):
+        if n not in key:
+            neighbours = {names[i - i % 4]} | ({names[i - i % 4 + 4]} if i - i % 4 + 4 < len(names) else set())
+            assert neighbours <= {m for p in keyed if n in p for m in p}
+    assert len(keyed) < len(every) / 2
+
+
 def test_keyframes_map_a_quarter_and_register_the_rest_by_absolute_pose(tiny_build, tmp_path):
     """With ``keyframe_step = 4`` the model holds every fourth frame; the other frames are registered to it by
-    their absolute poses, in the poses only, the last one (matched to no keyframe) through frames registered
-    before it. The poses' error against the truth after a Sim(3) fit: measured 0.054 % of the path with keyframes
+    their absolute poses, in the poses only, the last three through the keyframe before them. The poses' error against the truth after a Sim(3) fit: measured 0.054 % of the path with keyframes
     against 0.063 % mapping every frame; the test allows the generality bar's 0.5 %. A step that is not a power of
     two with quadratic matching is refused."""
     from aatrack_build import quality
@@ -290,3 +315,20 @@ def test_keyframes_map_a_quarter_and_register_the_rest_by_absolute_pose(tiny_bui
         _sfm_with(tiny_build, tmp_path, {"keyframe_step": 3})
     with pytest.raises(StageError, match="at least 1, or 0"):
         _sfm_with(tiny_build, tmp_path, {"keyframe_step": -1})
+
+
+def test_keyframes_that_do_not_hold_map_every_frame_after_matching_the_missing_pairs(tiny_build, tmp_path):
+    """Where too few frames register to the keyframes (here a bar of 101 %, which none can meet), the stage matches
+    the pairs of two non-keyframes as well, on a copy of the keyframes' matches, and maps every frame."""
+    from aatrack_build import colmap
+    from aatrack_build.sfm import Config, match_plan
+
+    _copy(tiny_build, tmp_path)
+    p = _sfm_with(tiny_build, tmp_path, {"keyframe_step": 4, "keyframes_min_registered": 1.01})
+    report = json.loads((p.layout.sfm / "report.json").read_text())
+    names = schema.read_parquet(p.layout.frames, "frames").to_pydict()["image_name"]
+    plan = match_plan(Config(), names, 4) | match_plan(Config(), names, 1)
+    assert report["keyframes"] == 40 and report["registered_by_absolute_pose"] == 0 and report["registered"] == 40
+    assert report["matched_pairs"] == len(plan)
+    held = [colmap.matched_pairs(db) for db in p.layout.cache("sfm").glob("matches-*.db")]
+    assert plan in held and match_plan(Config(), names, 4) in held
