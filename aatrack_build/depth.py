@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import sys
 from dataclasses import asdict, dataclass
@@ -113,6 +114,12 @@ class Config:
     whole canopy or roof is not invented or erased."""
     refine_iterations: int = 3
     """GrabCut iterations per frame."""
+    workers: int = 0
+    """Baking processes; 0 = one per core (at most 2) for 150 frames or more, 1 for fewer. Each frame's map is
+    the same bytes whichever process bakes it. A second process pays where a core is free: a sequence built alone,
+    or the longer of two built side by side once the shorter is done. seq1's stage alone, one against two
+    processes, two rounds: 136.1 / 119.7 s against 112.6 / 96.2 s (1.2x: the stereo fusion before the baking stays
+    in one process, and Open3D's ray casting used both cores already), the same bytes."""
     stereo_height_margin_m: float = 2.0
     """Stereo structure is no higher than the sparse cloud's tallest (99.5th percentile) plus this: a false match
     with a large disparity floats a voxel between the camera and the scene (on a generated hover at 40 m, voxels
@@ -420,7 +427,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
 
     work = layout.work("depth")
     # maps baked before a kill are reused only under the same settings, inputs and code
-    key = hashlib.sha256(json.dumps([asdict(cfg), _sha(layout.poses), _sha(layout.points), _sha(layout.ground_plane),
+    settings = {k: v for k, v in asdict(cfg).items() if k != "workers"}  # the maps do not depend on it
+    key = hashlib.sha256(json.dumps([settings, _sha(layout.poses), _sha(layout.points), _sha(layout.ground_plane),
                                      code_version(sys.modules[__name__])]).encode()).hexdigest()
     if work.exists() and (not (work / "key").exists() or (work / "key").read_text() != key):
         shutil.rmtree(work)
@@ -430,13 +438,21 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     todo = [i for i in reg if not (work / "maps" / f"{i:06d}.npz").exists()]
     if len(todo) < len(reg):
         info(f"  resuming: {len(reg) - len(todo)} of {len(reg)} depth maps already baked")
-    images = mf.input_paths(m, layout)[1]
-    for i in progress(todo, f"baking depth {m.name}"):
-        image = _frame(images / frames["image_name"][i]) if cfg.refine_edges else None
-        out = baker.bake(qvec_to_rotmat(poses["qvec"][i]), np.array(poses["tvec"][i]), image)
-        tmp = work / "maps" / f".{i:06d}.tmp.npz"
-        np.savez_compressed(tmp, depth=out["depth"], structure=out["structure"], valid=out["valid"])
-        tmp.replace(work / "maps" / f"{i:06d}.npz")
+    job = {"images": mf.input_paths(m, layout)[1], "names": frames["image_name"], "qvec": poses["qvec"],
+           "tvec": poses["tvec"], "maps": work / "maps", "refine": cfg.refine_edges}
+    workers = cfg.workers or (min(2, os.cpu_count() or 1) if len(todo) >= 150 else 1)
+    if workers == 1:
+        _init_baker((V, F, cfg, K, W, Hh, ground), job, baker)
+        for i in progress(todo, f"baking depth {m.name}"):
+            _bake(i)
+    else:
+        import multiprocessing as mp
+
+        chunks = [todo[k:k + 8] for k in range(0, len(todo), 8)]
+        with mp.get_context("spawn").Pool(workers, initializer=_init_baker, initargs=((V, F, cfg, K, W, Hh, ground), job)) as pool:
+            for _ in progress(pool.imap_unordered(_bake_many, chunks), f"baking depth {m.name} ({workers} processes)",
+                              total=len(chunks)):
+                pass
     tmp = layout.dir / ".depth.tmp"
     remove(tmp)
     shutil.copytree(work / "maps", tmp)
@@ -473,6 +489,31 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
          f"mean structure fraction {np.nanmean(rows['structure_fraction']):.3f}"
          + (f"; no depth for unregistered frames {unreg}" if unreg else ""))
     return layout.depth
+
+
+_JOB: dict = {}
+
+
+def _init_baker(baker_args: tuple, job: dict, baker: Baker | None = None) -> None:
+    """A baking process's state: its own ray scene (``Baker(*baker_args)``) and what each frame needs."""
+    _JOB.clear()
+    _JOB.update(job, baker=baker or Baker(*baker_args))
+
+
+def _bake(i: int) -> None:
+    """Bake frame i into the work folder (written under a temporary name, renamed when complete)."""
+    j = _JOB
+    image = _frame(j["images"] / j["names"][i]) if j["refine"] else None
+    out = j["baker"].bake(qvec_to_rotmat(j["qvec"][i]), np.array(j["tvec"][i]), image)
+    tmp = j["maps"] / f".{i:06d}.tmp.npz"
+    np.savez_compressed(tmp, depth=out["depth"], structure=out["structure"], valid=out["valid"])
+    tmp.replace(j["maps"] / f"{i:06d}.npz")
+
+
+def _bake_many(idx: list[int]) -> int:
+    for i in idx:
+        _bake(i)
+    return len(idx)
 
 
 def _frame(path: Path) -> np.ndarray:

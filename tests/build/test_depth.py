@@ -115,3 +115,25 @@ def test_edge_refinement_moves_a_structure_edge_onto_the_image():
     assert np.array_equal(s[far], built[far])
     s2, d2 = depth.refine_structure(img, built, z, band, 3)
     assert np.array_equal(s, s2) and np.array_equal(d, d2)
+
+
+def test_two_baking_processes_give_the_same_maps_as_one(tiny_build, tmp_path):
+    """``workers = 2`` bakes tiny's 40 frames in two spawned processes, each with its own ray scene: every map is
+    the same bytes as the one-process build's, and the stage publishes them as before."""
+    import dataclasses
+    import shutil
+
+    from aatrack_build.pipeline import Pipeline
+    from aatrack_core.fsutil import sha256_file
+
+    shutil.copytree(tiny_build.layout.dir, tmp_path / "tiny")
+    m = tiny_build.manifest
+    stages = {k: dict(v) for k, v in m.stages.items()}
+    stages["depth"] = {**stages.get("depth", {}), "workers": 2}
+    p = Pipeline(dataclasses.replace(m, stages=stages), tmp_path)
+    res = {s.stage: s.status for s in p.run(until="depth")}
+    assert res["depth"] == "built" and res["sfm"] == "skipped"
+    one = sorted(tiny_build.layout.depth.glob("*.npz"))
+    two = sorted(p.layout.depth.glob("*.npz"))
+    assert [f.name for f in one] == [f.name for f in two] and len(one) == 40
+    assert [sha256_file(f) for f in one] == [sha256_file(f) for f in two]
