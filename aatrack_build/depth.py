@@ -455,7 +455,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 pass
     tmp = layout.dir / ".depth.tmp"
     remove(tmp)
-    shutil.copytree(work / "maps", tmp)
+    shutil.copytree(work / "maps", tmp, ignore=shutil.ignore_patterns(".*.tmp.npz"))  # a killed write's leftovers
     rows = {k: [] for k in ("frame", "has_depth", "file", "stride", "grid_width", "grid_height", "qvec", "tvec", "fx", "fy",
                             "cx", "cy", "structure_fraction", "bytes")}
     regset = set(reg)
@@ -501,11 +501,13 @@ def _init_baker(baker_args: tuple, job: dict, baker: Baker | None = None) -> Non
 
 
 def _bake(i: int) -> None:
-    """Bake frame i into the work folder (written under a temporary name, renamed when complete)."""
+    """Bake frame i into the work folder (written under a temporary name, renamed when complete). A pool's process
+    outlives a SIGKILLed build by the chunk it holds; a resumed build baking the same frame then writes the same
+    bytes under its own temporary name, and either rename leaves the finished map."""
     j = _JOB
     image = _frame(j["images"] / j["names"][i]) if j["refine"] else None
     out = j["baker"].bake(qvec_to_rotmat(j["qvec"][i]), np.array(j["tvec"][i]), image)
-    tmp = j["maps"] / f".{i:06d}.tmp.npz"
+    tmp = j["maps"] / f".{i:06d}.{os.getpid()}.tmp.npz"  # per process: a killed build's orphan may still write i
     np.savez_compressed(tmp, depth=out["depth"], structure=out["structure"], valid=out["valid"])
     tmp.replace(j["maps"] / f"{i:06d}.npz")
 
