@@ -106,10 +106,15 @@ def image_names_in_db(db: Path) -> list[str]:
         return [im.name for im in sorted(d.read_all_images(), key=lambda i: i.image_id)]
 
 
-def match_sequential(db: Path, overlap: int, threads: int, quadratic: bool = False) -> None:
+def _matching(threads: int) -> pycolmap.FeatureMatchingOptions:
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = threads
     mo.use_gpu = False
+    return mo
+
+
+def match_sequential(db: Path, overlap: int, threads: int, quadratic: bool = False) -> None:
+    mo = _matching(threads)
     po = pycolmap.SequentialPairingOptions()
     po.overlap = overlap
     po.quadratic_overlap = quadratic
@@ -125,12 +130,9 @@ def match_pairs(db: Path, pairs: list[tuple[str, str]], threads: int) -> None:
     with tempfile.TemporaryDirectory(dir=Path(db).parent) as d:
         lst = Path(d) / "pairs.txt"
         lst.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-        mo = pycolmap.FeatureMatchingOptions()
-        mo.num_threads = threads
-        mo.use_gpu = False
         po = pycolmap.ImportedPairingOptions()
         po.match_list_path = str(lst)
-        pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, verification_options=_verification(),
+        pycolmap.match_image_pairs(db, matching_options=_matching(threads), pairing_options=po, verification_options=_verification(),
                                    device=pycolmap.Device.cpu)
 
 
@@ -150,10 +152,7 @@ def _verification() -> pycolmap.TwoViewGeometryOptions:
 
 
 def match_exhaustive(db: Path, threads: int) -> None:
-    mo = pycolmap.FeatureMatchingOptions()
-    mo.num_threads = threads
-    mo.use_gpu = False
-    pycolmap.match_exhaustive(db, matching_options=mo, device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(db, matching_options=_matching(threads), device=pycolmap.Device.cpu)
 
 
 @dataclass(frozen=True)

@@ -232,10 +232,14 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     db, timing = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan)
     hfov, hfov_source = focal_prior(cfg, layout, W, H)
 
-    with colmap.log_to(log):
+    def prepare(db: Path) -> int:
+        """The camera prior and the pose priors the mapper reads from the database; returns the priors' count."""
         colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H, hfov))
-        n_priors = colmap.set_pose_priors(db, _prior_positions(frames) if cfg.pose_priors else {},
-                                          np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m]))
+        return colmap.set_pose_priors(db, _prior_positions(frames) if cfg.pose_priors else {},
+                                      np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m]))
+
+    with colmap.log_to(log):
+        n_priors = prepare(db)
         t0 = time.time()
         prior = camera_params(cfg, W, H, hfov)[0]
         bound = cfg.max_focal_change_default if hfov_source == "default" else cfg.max_focal_change
@@ -273,9 +277,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 plan = plan | match_plan(cfg, names, 1)
                 db, more = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan, base=db)
                 timing["match_s"] = timing.get("match_s", 0.0) + more.get("match_s", 0.0)
-                colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H, hfov))
-                colmap.set_pose_priors(db, _prior_positions(frames) if cfg.pose_priors else {},
-                                       np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m]))
+                prepare(db)
                 t0 = time.time()
                 keys, extra = names, {}
                 models, rejected = map_with_prior(keys)

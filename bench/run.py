@@ -194,8 +194,9 @@ def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres, masks: Pa
         t["extract"] = time.perf_counter() - t0
         _phase_done("ours" if ours else "COLMAP defaults", "extract", t["extract"], len(names))
         t0 = time.perf_counter()
-        if ours:
-            colmap.match_sequential(db, cfg.overlap, cfg.threads, cfg.quadratic_overlap)
+        if ours:  # the stage's pairs and threads (every sequential pair on 60 frames: keyframes start at 400)
+            colmap.match_pairs(db, sorted(sfm.match_plan(cfg, names, sfm.keyframe_step_for(cfg, len(names)))),
+                               cfg.match_threads)
         else:
             colmap.match_exhaustive(db, 2)
         t["match"] = time.perf_counter() - t0

@@ -285,8 +285,9 @@ def test_the_match_plan_of_every_frame_is_pycolmap_s_sequential_pairs(tiny_build
 
 def test_keyframes_map_a_quarter_and_register_the_rest_by_absolute_pose(tiny_build, tmp_path):
     """With ``keyframe_step = 4`` the model holds every fourth frame; the other frames are registered to it by
-    their absolute poses, in the poses only, the last three through the keyframe before them. The poses' error against the truth after a Sim(3) fit: measured 0.054 % of the path with keyframes
-    against 0.063 % mapping every frame; the test allows the generality bar's 0.5 %. A step that is not a power of
+    their absolute poses, in the poses only, the last three through the keyframe before them. The poses' error
+    against the truth after a Sim(3) fit: measured 0.054 % of the path with keyframes against 0.063 % mapping every
+    frame; the test allows the generality bar's 0.5 %. A step that is not a power of
     two with quadratic matching is refused."""
     from aatrack_build import quality
     from aatrack_build.colmap import read_model
