@@ -3,6 +3,9 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+# --no-compile: byte-compiling every installed module took 29 of the install's 45 s here; Python compiles the
+# modules a command imports on their first import instead (once: the .pyc files are written into the venv).
+PIP    := pip install --quiet --no-compile
 
 .PHONY: venv dataset test bench sweep clean ray
 
@@ -10,17 +13,17 @@ venv: $(STAMP)
 
 $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -r requirements.txt
-	$(PY) -m pip install --quiet --no-deps -r requirements-nodeps.txt
-	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(PY) -m $(PIP) --upgrade pip
+	$(PY) -m $(PIP) -r requirements.txt
+	$(PY) -m $(PIP) --no-deps -r requirements-nodeps.txt
+	$(PY) -m $(PIP) --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 ## Generate the default sequences, run every build stage on them, then the data-quality checks
 ## (a failed check is reported in build/<seq>/quality.txt; `aatrack check` itself exits 1 on it).
 dataset: venv
 	$(VENV)/bin/aatrack build seq0 seq1 --until tracks --jobs 2
-	$(VENV)/bin/aatrack check seq0 seq1 || echo "make dataset: some quality checks failed, see build/seq0/quality.txt and build/seq1/quality.txt"
+	$(VENV)/bin/aatrack check seq0 seq1 --jobs 2 || echo "make dataset: some quality checks failed, see build/seq0/quality.txt and build/seq1/quality.txt"
 
 ## Eight randomized generated variants (scene family, flight, camera), each built and checked against its truth:
 ## build/sweep/report.{md,json,png}. A failing variant does not stop the others.
@@ -36,12 +39,12 @@ test: venv ray .venv-toolkits/.installed
 ray: $(VENV)/.ray-installed
 
 $(VENV)/.ray-installed: requirements-ray.txt $(STAMP)
-	$(PY) -m pip install --quiet -r requirements-ray.txt
+	$(PY) -m $(PIP) -r requirements-ray.txt
 	touch $@
 
 .venv-toolkits/.installed: requirements-toolkits.txt
 	test -x .venv-toolkits/bin/python || $(PYTHON) -m venv .venv-toolkits
-	.venv-toolkits/bin/python -m pip install --quiet -r requirements-toolkits.txt
+	.venv-toolkits/bin/python -m $(PIP) -r requirements-toolkits.txt
 	touch $@
 
 ## Benchmarks: writes bench/out/results.json and bench/out/results.md.
@@ -51,7 +54,7 @@ bench: venv .venv-peers/.installed
 
 .venv-peers/.installed: requirements-peers.txt
 	test -x .venv-peers/bin/python || $(PYTHON) -m venv .venv-peers
-	.venv-peers/bin/python -m pip install --quiet -r requirements-peers.txt
+	.venv-peers/bin/python -m $(PIP) -r requirements-peers.txt
 	touch $@
 
 clean:

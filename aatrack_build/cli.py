@@ -92,36 +92,52 @@ def build_many(ms: list[mf.Manifest], until, force, jobs: int, root, keep_going:
 
 def _build_parallel(ms: list[mf.Manifest], until, force, jobs: int, root, log_dir: Optional[Path] = None) -> list[str]:
     """One `aatrack build` process per sequence, at most ``jobs`` at a time; progress bars off, log lines kept."""
+    cmds = {}
+    for m in ms:
+        cmd = [sys.executable, "-m", "aatrack_build.cli", "build", str(m.path)]
+        for opt, val in (("--until", until), ("--force", force), ("--root", _root(root))):
+            if val is not None:
+                cmd += [opt, str(val)]
+        cmds[m.name] = cmd
+    return _in_processes(cmds, jobs, log_dir, done=None if log_dir is None else "built")
+
+
+def _in_processes(cmds: dict[str, list[str]], jobs: int, log_dir: Optional[Path] = None, echo: bool = False,
+                  done: Optional[str] = None) -> list[str]:
+    """Each command (name -> argv) in its own process, at most ``jobs`` at a time, with progress bars off and
+    NumPy's BLAS threads shared out (``shared_cores_env``); returns the names that exited non-zero, in order.
+    Output goes to the terminal as it comes, or with ``log_dir`` to ``log_dir/<name>.log``: ``echo`` prints a
+    log whole when its process ends (one sequence's report not interleaved with another's), ``done`` is the word
+    of the line a success prints."""
     import subprocess
     import time
 
     env = {**os.environ, "AATRACK_NO_PROGRESS": "1", **shared_cores_env(jobs, os.environ)}
-    todo, running, failed, logs = list(ms), {}, [], []
+    todo, running, failed = list(cmds), {}, []
     if log_dir is not None:
         log_dir.mkdir(parents=True, exist_ok=True)
     while todo or running:
         while todo and len(running) < jobs:
-            m = todo.pop(0)
-            cmd = [sys.executable, "-m", "aatrack_build.cli", "build", str(m.path)]
-            for opt, val in (("--until", until), ("--force", force), ("--root", _root(root))):
-                if val is not None:
-                    cmd += [opt, str(val)]
-            log = open(log_dir / f"{m.name}.log", "w") if log_dir is not None else None
-            logs.append(log)
-            running[m.name] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT if log else None)
-        for name, proc in list(running.items()):
-            if proc.poll() is not None:
-                del running[name]
-                if proc.returncode != 0:
-                    failed.append(name)
-                    console.print(f"[red]✗[/] {name} failed (exit {proc.returncode})")
-                elif log_dir is not None:
-                    console.print(f"[green]✓[/] {name} built")
+            name = todo.pop(0)
+            log = open(log_dir / f"{name}.log", "w") if log_dir is not None else None
+            running[name] = (subprocess.Popen(cmds[name], env=env, stdout=log,
+                                              stderr=subprocess.STDOUT if log else None), log)
+        for name, (proc, log) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            del running[name]
+            if log is not None:
+                log.close()
+                if echo:
+                    sys.stdout.write((log_dir / f"{name}.log").read_text())
+                    sys.stdout.flush()
+            if proc.returncode != 0:
+                failed.append(name)
+                console.print(f"[red]✗[/] {name} failed (exit {proc.returncode})")
+            elif done is not None:
+                console.print(f"[green]✓[/] {name} {done}")
         time.sleep(0.2)
-    for log in logs:
-        if log is not None:
-            log.close()
-    return failed
+    return [n for n in cmds if n in failed]
 
 
 @app.command(epilog="Example: aatrack sweep 8   |   aatrack sweep 2 --frames 150 --first-seed 5010")
@@ -177,6 +193,7 @@ def status(seqs: SeqArg, verify: Annotated[bool, typer.Option(help="Re-read ever
 @app.command(epilog="Example: aatrack check tiny   |   aatrack check seq0 --build   (exit 1 when a check fails)")
 def check(seqs: SeqArg,
           build: Annotated[bool, typer.Option(help="Build whatever is missing or stale first (default: check the artifacts as they are).")] = False,
+          jobs: Annotated[int, typer.Option(help="Check this many sequences at once, each in its own process (each report printed whole as it ends).")] = 1,
           root: RootOpt = None):
     """Data-quality checks of a built sequence: schemas, consistency, thresholds, errors against truth.
 
@@ -184,7 +201,15 @@ def check(seqs: SeqArg,
     """
     failed = []
     ms = _manifests(seqs)
-    for m in ms:
+    parallel = jobs > 1 and len(ms) > 1
+    if parallel:
+        import tempfile
+
+        cmds = {m.name: [sys.executable, "-m", "aatrack_build.cli", "check", str(m.path)]
+                + (["--build"] if build else []) + (["--root", str(_root(root))] if _root(root) else []) for m in ms}
+        with tempfile.TemporaryDirectory() as d:
+            failed = _in_processes(cmds, jobs, Path(d), echo=True)
+    for m in [] if parallel else ms:
         p = _pipeline(m, root)
         try:
             if build:
