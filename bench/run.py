@@ -170,21 +170,22 @@ def _phase_done(who: str, phase: str, seconds: float, frames: int) -> None:
     print(f"  {who}: {phase} {seconds:.1f} s ({seconds / frames:.3f} s per frame)", file=sys.stderr, flush=True)
 
 
-def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres, masks: Path | None = None) -> dict:
+def _sfm_once(names, image_dir, work: Path, cfg, params, truth_centres, masks: Path | None = None) -> dict:
+    """Extraction, matching and mapping of these frames from nothing: with ``cfg`` (the sfm stage's configuration)
+    and ``params`` (its camera prior) as the stage runs them, or with COLMAP's defaults when ``cfg`` is None."""
+    import cv2
     import numpy as np
 
     from aatrack_build import colmap, sfm
 
-    cfg = sfm.Config()
+    ours = cfg is not None
+    who = "ours" if ours else "COLMAP defaults"
     db = work / "database.db"
     t = {}
-    import cv2
-
     h, w = cv2.imread(str(image_dir / names[0])).shape[:2]
     with colmap.log_to(work / "log"):
         t0 = time.perf_counter()
         if ours:
-            params = sfm.camera_params(cfg, w, h)
             colmap.import_images(db, image_dir, names, cfg.camera_model, params)
             colmap.extract(db, image_dir, names, cfg.camera_model, params, cfg.max_features, cfg.threads, cfg.first_octave,
                            mask_dir=masks)
@@ -192,21 +193,24 @@ def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres, masks: Pa
             colmap.import_images(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0])
             colmap.extract(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0], 8192, 2, -1)
         t["extract"] = time.perf_counter() - t0
-        _phase_done("ours" if ours else "COLMAP defaults", "extract", t["extract"], len(names))
+        _phase_done(who, "extract", t["extract"], len(names))
         t0 = time.perf_counter()
-        if ours:  # the stage's pairs and threads (every sequential pair on 60 frames: keyframes start at 400)
-            colmap.match_pairs(db, sorted(sfm.match_plan(cfg, names, sfm.keyframe_step_for(cfg, len(names)))),
-                               cfg.match_threads)
+        step = sfm.keyframe_step_for(cfg, len(names)) if ours else 1
+        if ours:  # the stage's pairs and threads
+            colmap.match_pairs(db, sorted(sfm.match_plan(cfg, names, step)), cfg.match_threads)
         else:
             colmap.match_exhaustive(db, 2)
         t["match"] = time.perf_counter() - t0
-        _phase_done("ours" if ours else "COLMAP defaults", "match", t["match"], len(names))
+        _phase_done(who, "match", t["match"], len(names))
         t0 = time.perf_counter()
-        opt = sfm.map_options(cfg, cfg.refine_focal) if ours else colmap.MapOptions(threads=2, defaults=True)
-        rec, _ = colmap.largest(colmap.incremental_map(db, image_dir, work / "maps", opt))
+        if ours:  # keyframes mapped, the other frames registered to the model (every frame below 400)
+            _, centres = _map_and_register(cfg, db, image_dir, work / "maps", names, step)
+        else:
+            rec, _ = colmap.largest(colmap.incremental_map(db, image_dir, work / "maps",
+                                                           colmap.MapOptions(threads=2, defaults=True)))
+            centres = {n: v["centre"] for n, v in (colmap.poses(rec) if rec else {}).items()}
         t["map"] = time.perf_counter() - t0
-        _phase_done("ours" if ours else "COLMAP defaults", "map", t["map"], len(names))
-    centres = {n: v["centre"] for n, v in (colmap.poses(rec) if rec else {}).items()}
+        _phase_done(who, "map", t["map"], len(names))
     out = {f"{k}_s_per_frame": round(v / len(names), 4) for k, v in t.items()}
     out["total_s"] = round(sum(t.values()), 2)
     out["registered_fraction"] = round(float(np.mean([n in centres for n in names])), 4)
@@ -215,32 +219,71 @@ def _sfm_once(names, image_dir, work: Path, ours: bool, truth_centres, masks: Pa
     return out
 
 
-@bench
-def sfm_vs_exhaustive() -> dict:
-    """SfM seconds per frame by phase: ours (focal prior, sequential matching, tuned mapping) against COLMAP's
-    defaults with exhaustive matching, side by side on the same frames of a generated sequence (BENCH_SEQ, default seq0; default profile)."""
-    import numpy as np
+def _map_and_register(cfg, db: Path, image_dir: Path, work: Path, names: list[str], step: int):
+    """The stage's mapping on a matched database: the keyframes ``step`` apart mapped, the other frames registered
+    to the model by absolute pose; (the model, camera centres by image name)."""
+    from aatrack_build import colmap, sfm
 
+    keys = sfm.keyframes(names, step)
+    rec, _ = colmap.largest(sfm._map(cfg, db, image_dir, work, keys, len(names), cfg.refine_focal))
+    centres = {k: v["centre"] for k, v in (colmap.poses(rec) if rec else {}).items()}
+    if rec and len(keys) < len(names):
+        centres.update({k: v["centre"] for k, v in colmap.register_to_model(
+            db, rec, [n for n in names if n not in centres], cfg.seed).items()})
+    return rec, centres
+
+
+def _bench_sequences() -> list:
+    """(name, Pipeline) of the two sequences the SfM benches compare on, ingested: seq0 (887 frames, 960 x 540) and
+    the sweep's first variant generated as long as seq0 (sweep_5000 at 887 frames, 640 x 360, under build/bench/:
+    ``aatrack sweep``'s scene, flight and camera draw for seed 5000; its own 200 frames are too few for keyframes)."""
+    from aatrack_build import sweep
     from aatrack_build.pipeline import Pipeline
     from aatrack_core import manifest as mf
+
+    root = Path(__file__).resolve().parent.parent / "build"
+    variant = root / "bench" / "manifests" / "sweep_5000.toml"
+    if not variant.exists():
+        sweep.write_manifests(variant.parent, [5000], mf.load("seq0").synth["frames"], 640, 360)
+    out = [("seq0", Pipeline(mf.load("seq0"), root)), ("sweep_5000", Pipeline(mf.load(str(variant)), root / "bench"))]
+    for _, p in out:
+        p.run(until="ingest")
+    return out
+
+
+@bench
+def sfm_vs_exhaustive() -> dict:
+    """The whole SfM (extraction, matching, mapping) from nothing: ours (the stage's configuration and camera prior,
+    its pairs and keyframes) against COLMAP's defaults with exhaustive matching, side by side on the first
+    BENCH_SFM_FRAMES frames (default 300) of seq0 and of sweep_5000 at seq0's length (``_bench_sequences``).
+    Exhaustive matching is quadratic in the frames: on 300 frames of seq0 it is 44,850 pairs, about an hour here,
+    and a line is printed as each phase ends. ``time_ratio`` is the defaults' total seconds over ours, the worse of
+    the two sequences."""
+    import numpy as np
+
+    from aatrack_build import sfm
     from aatrack_core import schema
 
-    n = int(__import__("os").environ.get("BENCH_SFM_FRAMES", "60"))
-    p = Pipeline(mf.load(BENCH_SEQ))
-    p.run(until="ingest")
-    names = schema.read_parquet(p.layout.frames, "frames").to_pydict()["image_name"][:n]
-    truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])[:n]
+    n = int(__import__("os").environ.get("BENCH_SFM_FRAMES", "300"))
     out = {"frames": n}
-    with tempfile.TemporaryDirectory() as d:
-        (Path(d) / "a").mkdir()
-        (Path(d) / "b").mkdir()
-        import cv2
+    for seq, p in _bench_sequences():
+        names = schema.read_parquet(p.layout.frames, "frames").to_pydict()["image_name"][:n]
+        truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])[:n]
+        cfg = p.config("sfm")
+        with tempfile.TemporaryDirectory() as d:
+            (Path(d) / "a").mkdir()
+            (Path(d) / "b").mkdir()
+            import cv2
 
-        h, w = cv2.imread(str(p.layout.images / names[0])).shape[:2]
-        out["ours"] = _sfm_once(names, p.layout.images, Path(d) / "a", True, truth,
-                                _stage_masks(p.layout, names, w, h, Path(d) / "masks"))
-        out["colmap_defaults_exhaustive"] = _sfm_once(names, p.layout.images, Path(d) / "b", False, truth)
-    out["time_ratio"] = round(out["colmap_defaults_exhaustive"]["total_s"] / out["ours"]["total_s"], 2)
+            h, w = cv2.imread(str(p.layout.images / names[0])).shape[:2]
+            params = sfm.camera_params(cfg, w, h, sfm.focal_prior(cfg, p.layout, w, h)[0])
+            row = {"ours": _sfm_once(names, p.layout.images, Path(d) / "a", cfg, params, truth,
+                                     _stage_masks(p.layout, names, w, h, Path(d) / "masks")),
+                   "colmap_defaults_exhaustive": _sfm_once(names, p.layout.images, Path(d) / "b", None, None, truth)}
+        row["time_ratio"] = round(row["colmap_defaults_exhaustive"]["total_s"] / row["ours"]["total_s"], 2)
+        print(f"  {seq}: {row}", file=sys.stderr, flush=True)
+        out[seq] = row
+    out["time_ratio"] = min(out[s]["time_ratio"] for s in ("seq0", "sweep_5000"))
     return out
 
 
@@ -263,32 +306,23 @@ def sfm_mapping() -> dict:
     the configuration before keyframes) against the stage's default (``keyframe_step = 0``: keyframes as far apart
     as leaves ``min_keyframes`` of them, only the pairs ``sfm.match_plan`` gives them matched, the rest registered
     by absolute pose), side by side on the same features of the first BENCH_MAP_FRAMES frames (default: all) of
-    seq0 and of the first sweep variant (sweep_5000, all 200; its manifest is written with ``aatrack sweep``'s
-    defaults and the variant generated when the build has none): seconds per frame by phase, pairs matched,
+    seq0 and of sweep_5000 at seq0's length (``_bench_sequences``): seconds per frame by phase, pairs matched,
     registered fraction, camera error against the truth, the focal length's error. ``map_speedup`` is the ratio of
     the mapping's seconds per frame and ``sfm_speedup`` that of extraction, matching and mapping together, each the
-    worse of the two sequences; a sequence short enough to map every frame by default has 1.0. COLMAP's
-    defaults with exhaustive matching are timed by ``sfm_vs_exhaustive`` (on fewer frames: exhaustive matching of
-    300 would take hours here)."""
+    worse of the two sequences; a sequence short enough to map every frame by default has 1.0. COLMAP's defaults
+    with exhaustive matching are timed by ``sfm_vs_exhaustive`` (on 300 frames: exhaustive matching of 887 would
+    take most of a day here)."""
     import dataclasses
     import os
 
     import numpy as np
 
-    from aatrack_build import colmap, sfm, sweep
-    from aatrack_build.pipeline import Pipeline
-    from aatrack_core import manifest as mf
+    from aatrack_build import colmap, sfm
     from aatrack_core import schema
 
     n_max = int(os.environ.get("BENCH_MAP_FRAMES", "0")) or None
-    root = Path(__file__).resolve().parent.parent / "build"
     out = {}
-    for seq in ("seq0", "sweep_5000"):
-        if seq != "seq0" and not (root / "sweep" / "manifests" / f"{seq}.toml").exists():
-            sweep.write_manifests(root / "sweep" / "manifests", [5000], 200, 640, 360)  # `aatrack sweep`'s defaults
-        man = mf.load(seq) if seq == "seq0" else mf.load(str(root / "sweep" / "manifests" / f"{seq}.toml"))
-        p = Pipeline(man, root)
-        p.run(until="ingest")
+    for seq, p in _bench_sequences():
         frames = schema.read_parquet(p.layout.frames, "frames").to_pydict()
         names = frames["image_name"][:n_max]
         truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])[:len(names)]
@@ -317,22 +351,17 @@ def sfm_mapping() -> dict:
                 match = time.perf_counter() - t0
                 _phase_done(seq, f"match ({label}, {len(plan)} pairs)", match, len(names))
                 t0 = time.perf_counter()
-                keys = sfm.keyframes(names, step)
-                rec, _ = colmap.largest(sfm._map(c, db, p.layout.images, Path(d) / label, keys, len(names),
-                                                 c.refine_focal))
-                centres = {k: v["centre"] for k, v in colmap.poses(rec).items()}
-                if len(keys) < len(names):
-                    centres.update({k: v["centre"] for k, v in colmap.register_to_model(
-                        db, rec, [n for n in names if n not in centres], c.seed).items()})
+                rec, centres = _map_and_register(c, db, p.layout.images, Path(d) / label, names, step)
                 dt = time.perf_counter() - t0
                 _phase_done(seq, f"map ({label})", dt, len(names))
-                frac, err = _sim3_error_pct(names, centres, truth)
-                focal = float(next(iter(rec.cameras.values())).params[0])
-                return {"keyframe_step": step, "pairs": len(plan), "match_s_per_frame": round(match / len(names), 4),
-                        "map_s_per_frame": round(dt / len(names), 4),
-                        "sfm_s_per_frame": round((extract + match + dt) / len(names), 4),
-                        "registered_fraction": round(frac, 4), "camera_error_sim3_pct_of_path": round(err, 4),
-                        "focal_error_pct": round(100 * (focal / fx - 1), 3)}
+                row = {"keyframe_step": step, "pairs": len(plan), "match_s_per_frame": round(match / len(names), 4),
+                       "map_s_per_frame": round(dt / len(names), 4),
+                       "sfm_s_per_frame": round((extract + match + dt) / len(names), 4),
+                       "registered_fraction": round(len(centres) / len(names), 4)}
+                if len(centres) >= 3:  # no model: the fraction says so
+                    row["camera_error_sim3_pct_of_path"] = round(_sim3_error_pct(names, centres, truth)[1], 4)
+                    row["focal_error_pct"] = round(100 * (next(iter(rec.cameras.values())).params[0] / fx - 1), 3)
+                return row
 
             row["every_frame"] = mapped("every_frame", 1)
             step = sfm.keyframe_step_for(cfg, len(names))
