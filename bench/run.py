@@ -236,7 +236,8 @@ def _map_and_register(cfg, db: Path, image_dir: Path, work: Path, names: list[st
 def _bench_sequences() -> list:
     """(name, Pipeline) of the two sequences the SfM benches compare on, ingested: seq0 (887 frames, 960 x 540) and
     the sweep's first variant generated as long as seq0 (sweep_5000 at 887 frames, 640 x 360, under build/bench/:
-    ``aatrack sweep``'s scene, flight and camera draw for seed 5000; its own 200 frames are too few for keyframes)."""
+    ``aatrack sweep``'s scene, flight and camera draw for seed 5000; its own 200 frames are too few for keyframes).
+    BENCH_SFM_SEQS (comma-separated names) keeps some of them."""
     from aatrack_build import sweep
     from aatrack_build.pipeline import Pipeline
     from aatrack_core import manifest as mf
@@ -246,6 +247,8 @@ def _bench_sequences() -> list:
     if not variant.exists():
         sweep.write_manifests(variant.parent, [5000], mf.load("seq0").synth["frames"], 640, 360)
     out = [("seq0", Pipeline(mf.load("seq0"), root)), ("sweep_5000", Pipeline(mf.load(str(variant)), root / "bench"))]
+    only = __import__("os").environ.get("BENCH_SFM_SEQS")  # e.g. "sweep_5000": one of the two
+    out = [(n, p) for n, p in out if not only or n in only.split(",")]
     for _, p in out:
         p.run(until="ingest")
     return out
@@ -283,7 +286,7 @@ def sfm_vs_exhaustive() -> dict:
         row["time_ratio"] = round(row["colmap_defaults_exhaustive"]["total_s"] / row["ours"]["total_s"], 2)
         print(f"  {seq}: {row}", file=sys.stderr, flush=True)
         out[seq] = row
-    out["time_ratio"] = min(out[s]["time_ratio"] for s in ("seq0", "sweep_5000"))
+    out["time_ratio"] = min(r["time_ratio"] for r in out.values() if isinstance(r, dict))
     return out
 
 
@@ -370,7 +373,7 @@ def sfm_mapping() -> dict:
             row[f"{k}_speedup"] = round(row["every_frame"][f"{k}_s_per_frame"] / row["default"][f"{k}_s_per_frame"], 2)
         out[seq] = row
     for k in ("map", "sfm"):
-        out[f"{k}_speedup"] = min(out[s][f"{k}_speedup"] for s in ("seq0", "sweep_5000"))
+        out[f"{k}_speedup"] = min(r[f"{k}_speedup"] for r in out.values() if isinstance(r, dict))
     out["note"] = ("the default maps keyframes where a sequence has at least twice min_keyframes frames "
                    f"({sfm.Config().min_keyframes}); shorter ones map every frame, as before, at 1.0x")
     return out
