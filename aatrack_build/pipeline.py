@@ -14,6 +14,7 @@ import hashlib
 import importlib
 import importlib.util
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,14 @@ from aatrack_core.ui import info
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_BUILD_ROOT = ROOT / "build"
+
+
+def _cpu_seconds() -> float:
+    """CPU seconds this process and its finished children used so far (a stage's worker processes included:
+    a pool's processes count once they are joined). Beside the wall time in a stamp: with two sequences built side
+    by side, a stage's wall time depends on what the other build does meanwhile, its CPU time does not."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def code_version(mod) -> str:
@@ -270,7 +279,7 @@ class Pipeline:
         remove(self.layout.stamp(name))  # nothing passes for finished while the stage runs
         self.layout.dir.mkdir(parents=True, exist_ok=True)
         fp = self.fingerprint(name)
-        t0 = time.time()
+        t0, c0 = time.time(), _cpu_seconds()
         mod.run(cfg, self.layout, self.manifest)
         outs = {}
         for p in mod.outputs(self.layout):
@@ -282,12 +291,14 @@ class Pipeline:
             **fp,
             "outputs": outs,
             "seconds": round(time.time() - t0, 3),
+            "cpu_seconds": round(_cpu_seconds() - c0, 3),
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
         }
         atomic_write_text(self.layout.stamp(name), json.dumps(stamp, indent=1, default=str))
         self._write_effective_config()
         self.cache.save()
-        info(f"[green]✓[/] {self.manifest.name}:{name} done in {stamp['seconds']:.1f} s")
+        info(f"[green]✓[/] {self.manifest.name}:{name} done in {stamp['seconds']:.1f} s "
+             f"(CPU {stamp['cpu_seconds']:.1f} s)")
 
     def _write_effective_config(self) -> None:
         cfgs = {}

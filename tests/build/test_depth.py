@@ -119,8 +119,11 @@ def test_edge_refinement_moves_a_structure_edge_onto_the_image():
 
 def test_two_baking_processes_give_the_same_maps_as_one(tiny_build, tmp_path):
     """``workers = 2`` bakes tiny's 40 frames in two spawned processes, each with its own ray scene: every map is
-    the same bytes as the one-process build's, and the stage publishes them as before."""
+    the same bytes as the one-process build's, and the stage publishes them as before; its stamp's CPU seconds
+    count the two processes' work."""
     import dataclasses
+    import json
+    import os
     import shutil
 
     from aatrack_build.pipeline import Pipeline
@@ -131,8 +134,12 @@ def test_two_baking_processes_give_the_same_maps_as_one(tiny_build, tmp_path):
     stages = {k: dict(v) for k, v in m.stages.items()}
     stages["depth"] = {**stages.get("depth", {}), "workers": 2}
     p = Pipeline(dataclasses.replace(m, stages=stages), tmp_path)
+    before = os.times()
     res = {s.stage: s.status for s in p.run(until="depth")}
+    after = os.times()
     assert res["depth"] == "built" and res["sfm"] == "skipped"
+    children = after.children_user + after.children_system - before.children_user - before.children_system
+    assert children > 0 and json.loads(p.layout.stamp("depth").read_text())["cpu_seconds"] >= children - 0.01
     one = sorted(tiny_build.layout.depth.glob("*.npz"))
     two = sorted(p.layout.depth.glob("*.npz"))
     assert [f.name for f in one] == [f.name for f in two] and len(one) == 40
