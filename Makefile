@@ -50,7 +50,8 @@ $(VENV)/.ray-installed: requirements-ray.txt $(STAMP)
 ## Benchmarks: writes bench/out/results.json and bench/out/results.md.
 ## The OpenCV peers (CSRT, KCF) need opencv-contrib, whose cv2 clashes with the headless build: own venv.
 ## Most of its time is COLMAP's defaults with exhaustive matching on 300 frames of two sequences (sfm_vs_exhaustive,
-## hours on 2 cores; BENCH_SFM_FRAMES=60 for a quick one) and mapping every frame of them (sfm_mapping, 30 min).
+## stopped once they take 30 times ours, BENCH_EXHAUSTIVE_MAX_RATIO: hours on 2 cores; BENCH_SFM_FRAMES=60 for a
+## quick one) and mapping every frame of them (sfm_mapping, 30 min).
 bench: venv .venv-peers/.installed
 	$(PY) -m bench.run
 

@@ -62,9 +62,9 @@ def attempts_log(layout, stage: str) -> Path:
     return layout.dir / ".work" / "ray" / f"{stage}.log"
 
 
-def _die_with_parent() -> None:
-    """In the stage's process: be killed when the worker that started it dies (Linux), so that a retry never
-    overlaps an orphan still writing."""
+def die_with_parent() -> None:
+    """In a child process: be killed when the process that started it dies (Linux; elsewhere nothing). A stage's
+    process on a cluster worker calls it, so that a retry never overlaps an orphan still writing."""
     import ctypes
     import signal
 
@@ -94,7 +94,7 @@ def _run_stage(manifest_path: str, root: str, name: str, forced: bool, *upstream
     cmd = [sys.executable, "-m", "aatrack_build.cli", "build", manifest_path, "--root", root, "--until", name]
     if forced:
         cmd += ["--force", name]
-    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=_die_with_parent,
+    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=die_with_parent,
                        env={**os.environ, "AATRACK_NO_PROGRESS": "1"})
     sys.stderr.write(r.stderr)
     if r.returncode == 0:

@@ -170,10 +170,12 @@ def _phase_done(who: str, phase: str, seconds: float, frames: int) -> None:
     print(f"  {who}: {phase} {seconds:.1f} s ({seconds / frames:.3f} s per frame)", file=sys.stderr, flush=True)
 
 
-def _sfm_once(names, image_dir, work: Path, cfg, params, truth_centres, masks: Path | None = None) -> dict:
+def _sfm_once(names, image_dir, work: Path, cfg, params, truth_centres, masks: Path | None = None,
+              size: tuple[int, int] = (0, 0), phases: Path | None = None) -> dict:
     """Extraction, matching and mapping of these frames from nothing: with ``cfg`` (the sfm stage's configuration)
-    and ``params`` (its camera prior) as the stage runs them, or with COLMAP's defaults when ``cfg`` is None."""
-    import cv2
+    and ``params`` (its camera prior) as the stage runs them, or with COLMAP's defaults when ``cfg`` is None.
+    ``size`` is the frames' (width, height); ``phases``, where given, gets the seconds of each phase as it ends
+    (JSON), for a run stopped before the end."""
     import numpy as np
 
     from aatrack_build import colmap, sfm
@@ -182,7 +184,14 @@ def _sfm_once(names, image_dir, work: Path, cfg, params, truth_centres, masks: P
     who = "ours" if ours else "COLMAP defaults"
     db = work / "database.db"
     t = {}
-    h, w = cv2.imread(str(image_dir / names[0])).shape[:2]
+    w, h = size
+
+    def phase_done(phase: str, seconds: float) -> None:
+        t[phase] = seconds
+        _phase_done(who, phase, seconds, len(names))
+        if phases is not None:
+            phases.write_text(json.dumps(t))
+
     with colmap.log_to(work / "log"):
         t0 = time.perf_counter()
         if ours:
@@ -192,16 +201,14 @@ def _sfm_once(names, image_dir, work: Path, cfg, params, truth_centres, masks: P
         else:  # COLMAP's defaults: SIMPLE_RADIAL, focal guessed from the image size, first octave -1
             colmap.import_images(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0])
             colmap.extract(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0], 8192, 2, -1)
-        t["extract"] = time.perf_counter() - t0
-        _phase_done(who, "extract", t["extract"], len(names))
+        phase_done("extract", time.perf_counter() - t0)
         t0 = time.perf_counter()
         step = sfm.keyframe_step_for(cfg, len(names)) if ours else 1
         if ours:  # the stage's pairs and threads
             colmap.match_pairs(db, sorted(sfm.match_plan(cfg, names, step)), cfg.match_threads)
         else:
             colmap.match_exhaustive(db, 2)
-        t["match"] = time.perf_counter() - t0
-        _phase_done(who, "match", t["match"], len(names))
+        phase_done("match", time.perf_counter() - t0)
         t0 = time.perf_counter()
         if ours:  # keyframes mapped, the other frames registered to the model (every frame below 400)
             _, centres = _map_and_register(cfg, db, image_dir, work / "maps", names, step)
@@ -209,8 +216,7 @@ def _sfm_once(names, image_dir, work: Path, cfg, params, truth_centres, masks: P
             rec, _ = colmap.largest(colmap.incremental_map(db, image_dir, work / "maps",
                                                            colmap.MapOptions(threads=2, defaults=True)))
             centres = {n: v["centre"] for n, v in (colmap.poses(rec) if rec else {}).items()}
-        t["map"] = time.perf_counter() - t0
-        _phase_done(who, "map", t["map"], len(names))
+        phase_done("map", time.perf_counter() - t0)
     out = {f"{k}_s_per_frame": round(v / len(names), 4) for k, v in t.items()}
     out["total_s"] = round(sum(t.values()), 2)
     out["registered_fraction"] = round(float(np.mean([n in centres for n in names])), 4)
@@ -259,35 +265,82 @@ def sfm_vs_exhaustive() -> dict:
     """The whole SfM (extraction, matching, mapping) from nothing: ours (the stage's configuration and camera prior,
     its pairs and keyframes) against COLMAP's defaults with exhaustive matching, side by side on the first
     BENCH_SFM_FRAMES frames (default 300) of seq0 and of sweep_5000 at seq0's length (``_bench_sequences``).
-    Exhaustive matching is quadratic in the frames: on 300 frames of seq0 it is 44,850 pairs, about an hour here,
-    and a line is printed as each phase ends. ``time_ratio`` is the defaults' total seconds over ours, the worse of
-    the two sequences."""
+    Exhaustive matching is quadratic in the frames (on 300 frames, 44,850 pairs), and COLMAP's mapper then searches
+    for an initial pair again and again on a drone's small baselines: on 300 frames of sweep_5000 it had registered
+    73 frames after 57 minutes here. So the defaults run in a child process that is stopped once they have taken
+    BENCH_EXHAUSTIVE_MAX_RATIO (default 30, the goal) times ours: ``time_ratio`` is then at least that
+    (``time_ratio_is_lower_bound``), with the phases they finished. A line is printed as each phase ends.
+    ``time_ratio`` is the defaults' seconds over ours, the worse of the two sequences."""
+    import os
+
     import numpy as np
 
     from aatrack_build import sfm
     from aatrack_core import schema
 
-    n = int(__import__("os").environ.get("BENCH_SFM_FRAMES", "300"))
-    out = {"frames": n}
+    n = int(os.environ.get("BENCH_SFM_FRAMES", "300"))
+    max_ratio = float(os.environ.get("BENCH_EXHAUSTIVE_MAX_RATIO", "30"))
+    out = {"frames": n, "max_ratio": max_ratio}
+    rows = {}
     for seq, p in _bench_sequences():
-        names = schema.read_parquet(p.layout.frames, "frames").to_pydict()["image_name"][:n]
+        frames = schema.read_parquet(p.layout.frames, "frames").to_pydict()
+        names = frames["image_name"][:n]
+        size = (frames["width"][0], frames["height"][0])
         truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])[:n]
         cfg = p.config("sfm")
         with tempfile.TemporaryDirectory() as d:
             (Path(d) / "a").mkdir()
             (Path(d) / "b").mkdir()
-            import cv2
-
-            h, w = cv2.imread(str(p.layout.images / names[0])).shape[:2]
-            params = sfm.camera_params(cfg, w, h, sfm.focal_prior(cfg, p.layout, w, h)[0])
+            params = sfm.camera_params(cfg, *size, sfm.focal_prior(cfg, p.layout, *size)[0])
             row = {"ours": _sfm_once(names, p.layout.images, Path(d) / "a", cfg, params, truth,
-                                     _stage_masks(p.layout, names, w, h, Path(d) / "masks")),
-                   "colmap_defaults_exhaustive": _sfm_once(names, p.layout.images, Path(d) / "b", None, None, truth)}
-        row["time_ratio"] = round(row["colmap_defaults_exhaustive"]["total_s"] / row["ours"]["total_s"], 2)
+                                     _stage_masks(p.layout, names, *size, Path(d) / "masks"), size)}
+            budget = max_ratio * row["ours"]["total_s"]
+            row["colmap_defaults_exhaustive"] = _sfm_bounded(names, p.layout.images, Path(d) / "b", truth, size,
+                                                              budget)
+        theirs = row["colmap_defaults_exhaustive"]
+        row["time_ratio"] = round(theirs["total_s"] / row["ours"]["total_s"], 2)
+        row["time_ratio_is_lower_bound"] = "stopped_after_s" in theirs
         print(f"  {seq}: {row}", file=sys.stderr, flush=True)
-        out[seq] = row
-    out["time_ratio"] = min(r["time_ratio"] for r in out.values() if isinstance(r, dict))
+        rows[seq] = row
+    out.update(rows)
+    worst = min(rows.values(), key=lambda r: r["time_ratio"])
+    out["time_ratio"] = worst["time_ratio"]
+    out["time_ratio_is_lower_bound"] = worst["time_ratio_is_lower_bound"]
     return out
+
+
+def _sfm_defaults_child(names, image_dir: Path, work: Path, truth, size, result: Path) -> None:
+    from aatrack_build.cluster import die_with_parent
+
+    die_with_parent()  # a stopped bench leaves no COLMAP running
+    result.write_text(json.dumps(_sfm_once(names, image_dir, work, None, None, truth, size=size,
+                                           phases=result.with_suffix(".phases.json"))))
+
+
+def _sfm_bounded(names, image_dir: Path, work: Path, truth, size, budget_s: float) -> dict:
+    """``_sfm_once`` with COLMAP's defaults in a spawned process, stopped after ``budget_s`` seconds: its result, or
+    the phases it finished with ``stopped_after_s`` (``total_s`` is then the budget, a lower bound)."""
+    import multiprocessing as mp
+
+    result = work / "result.json"
+    proc = mp.get_context("spawn").Process(target=_sfm_defaults_child,
+                                           args=(names, image_dir, work, truth, size, result))
+    t0 = time.perf_counter()
+    proc.start()
+    proc.join(budget_s)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+        spent = time.perf_counter() - t0
+        print(f"  COLMAP defaults: stopped after {spent:.0f} s ({budget_s:.0f} s allowed)", file=sys.stderr,
+              flush=True)
+        phases = result.with_suffix(".phases.json")
+        done = json.loads(phases.read_text()) if phases.exists() else {}
+        return {**{f"{k}_s_per_frame": round(v / len(names), 4) for k, v in done.items()},
+                "stopped_after_s": round(spent, 1), "total_s": round(spent, 2)}
+    if proc.exitcode != 0 or not result.exists():
+        raise RuntimeError(f"COLMAP's defaults failed (exit code {proc.exitcode}); see {work / 'log'}")
+    return json.loads(result.read_text())
 
 
 def _sim3_error_pct(names, centres: dict, truth) -> tuple[float, float]:
