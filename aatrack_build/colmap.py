@@ -259,7 +259,8 @@ def register_to_model(db: Path, rec: pycolmap.Reconstruction, names: list[str], 
     to other non-model frames still finds points (passes until none is added). Each pose is COLMAP's LO-RANSAC and
     refinement with the model's camera and the incremental mapper's own acceptance (at least 30 inliers and a
     quarter of the correspondences within 12 px). Images that fail are left out. The model itself is not
-    changed: these images add no observations."""
+    changed: these images add no observations (``adjust_with_registered`` adds them); each entry's ``inliers``
+    maps the image's feature index to the model's point id."""
     mo = pycolmap.IncrementalMapperOptions()
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.ransac.max_error = mo.abs_pose_max_error
@@ -298,12 +299,52 @@ def register_to_model(db: Path, rec: pycolmap.Reconstruction, names: list[str], 
                 x, y, z, w = T.rotation.quat
                 out[n] = {"qvec": np.array([w, x, y, z]), "tvec": t, "centre": -R.T @ t, **_camera_entries(cam),
                           "observations": int(ok.sum()), "error": float(np.mean(np.linalg.norm(uv - P2[ok], axis=1)))}
-                added.append((n, {f: p for f, p, k in zip(feats, pids, ok) if k}))
+                inliers = {f: p for f, p, k in zip(feats, pids, ok) if k}
+                out[n]["inliers"] = inliers
+                added.append((n, inliers))
             if not added:
                 break
             tied.update(added)
             todo = [n for n in todo if n not in out]
     return out
+
+
+def adjust_with_registered(db: Path, rec: pycolmap.Reconstruction, registered: dict[str, dict], iterations: int,
+                           refine_focal: bool, refine_extra: bool, max_error_px: float = 4.0) -> int:
+    """Add the images ``register_to_model`` registered to ``rec``, at their poses, with their inliers within
+    ``max_error_px`` of the model's points as observations (the incremental mapper's own filter), then adjust every
+    pose, point and the focal length (and the radial term with ``refine_extra``) together for at most ``iterations``
+    (Ceres, one thread, a Cauchy loss: the inliers were taken at 12 px). Returns the observations added."""
+    cam_id = next(iter(rec.cameras))
+    cam = rec.cameras[cam_id]
+    added = 0
+    with pycolmap.Database.open(str(db)) as d:
+        ids = {im.name: im.image_id for im in d.read_all_images()}
+        for n, e in registered.items():
+            xy = d.read_keypoints(ids[n])[:, :2].astype(float)
+            T = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(e["qvec"])[[1, 2, 3, 0]]), np.asarray(e["tvec"]))
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=n, keypoints=xy, camera_id=cam_id, image_id=ids[n]),
+                                             T)
+            feats = np.array(list(e["inliers"]), int)
+            pids = [e["inliers"][f] for f in feats]
+            X = np.array([rec.points3D[p].xyz for p in pids], float).reshape(-1, 3)
+            R = T.rotation.matrix()
+            near = np.linalg.norm(cam.img_from_cam(X @ R.T + np.asarray(e["tvec"])) - xy[feats], axis=1) <= max_error_px
+            seen = set()
+            for f, p, ok in zip(feats, pids, near):
+                if ok and p not in seen:  # one observation of a point per image
+                    seen.add(p)
+                    rec.add_observation(p, pycolmap.TrackElement(ids[n], int(f)))
+                    added += 1
+    o = pycolmap.BundleAdjustmentOptions()
+    o.refine_focal_length = refine_focal
+    o.refine_extra_params = refine_extra
+    o.refine_principal_point = False
+    o.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    o.ceres.solver_options.num_threads = 1
+    o.ceres.solver_options.max_num_iterations = iterations
+    pycolmap.bundle_adjustment(rec, o)
+    return added
 
 
 def focal_sigma(rec: pycolmap.Reconstruction, refine_extra: bool, max_images: int = 100) -> float | None:

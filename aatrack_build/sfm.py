@@ -162,6 +162,17 @@ class Config:
     adjustment with every other frame's inliers added or the GPS as pose priors did not bring it back. 200 is the
     count the sweep's variants are built and checked with (every frame of 200), so the keyframes of a longer
     sequence are mapped as those are; a sequence shorter than twice that maps every frame, as before."""
+    final_ba_iterations: int = 0
+    """With keyframes: add the frames registered by absolute pose to the model, their inliers within 4 px as
+    observations, and adjust every pose, point and the focal length together for at most this many iterations
+    (``colmap.adjust_with_registered``); 0 skips it. Off: it makes the model more accurate but costs twice the
+    mapping it follows. seq0 and seq1 rebuilt from SfM with 1 iteration (their cached features and matches, side by
+    side, ``[stages.sfm] final_ba_iterations = 1`` in manifests extending them), without -> with: camera error
+    0.0191 -> 0.0152 and 0.0144 -> 0.0107 % of the path (mapping every frame of seq0: 0.0177), scale -0.182 ->
+    -0.172 and -0.157 -> -0.144 %, occlusion F1 0.901 -> 0.903 and 0.902 -> 0.910, every check passing; seq0's
+    adjustment took 137 s where mapping the keyframes and registering the rest took 72 s. A throwaway script on the
+    same databases: 5 iterations gave seq0 0.0146 % in 219 s; on seq1 one iteration without the Cauchy loss and
+    the 4 px filter made the error worse (0.0144 -> 0.0187 %)."""
     keyframes_min_registered: float = 0.98
     """... the check's bar on the registered fraction."""
     seed: int = 0
@@ -284,13 +295,22 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 rec, others = colmap.largest(models)
                 timing["map_s"] += time.time() - t0
 
+    by_pose = len(extra)
+    refined = cfg.refine_focal and rejected is None
+    if rec is not None and extra and cfg.final_ba_iterations > 0:
+        t0 = time.time()
+        with colmap.log_to(log):
+            n_obs = colmap.adjust_with_registered(db, rec, extra, cfg.final_ba_iterations, refined,
+                                                  refined and cfg.refine_distortion)
+        timing["final_ba_s"] = time.time() - t0
+        info(f"  sfm: the {len(extra)} registered frames added with {n_obs} observations and adjusted with the model")
+        extra = {}
     if rec is None:
         raise StageError(f"sfm found no model for {m.name} ({len(names)} frames): too little overlap or texture; "
                          f"try a larger overlap, more features (max_features), or check the frames. COLMAP log: {log}")
     ps = {**colmap.poses(rec), **extra}
     cam = next(iter(rec.cameras.values()))
     focal = float(cam.params[0])
-    refined = cfg.refine_focal and rejected is None
     with colmap.log_to(log):
         sigma = colmap.focal_sigma(rec, refined and cfg.refine_distortion) if refined else None
     reg = [n in ps for n in names]
@@ -309,7 +329,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
         "horizon_tilt_rms_deg": horizon_tilt(ps), "pose_priors": n_priors,
         "keyframe_step": step if len(keys) < len(names) else 1, "keyframes": len(keys),
-        "registered_by_absolute_pose": len(extra), "matched_pairs": len(plan),
+        "registered_by_absolute_pose": by_pose, "matched_pairs": len(plan),
     }
     # wall times vary from run to run: kept apart from the checksummed outputs so a rebuild gives identical bytes
     reused = timing.pop("reused", [])

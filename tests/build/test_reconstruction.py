@@ -95,6 +95,22 @@ def test_too_few_registered_frames_is_explicit(tiny_copy):
     assert "sfm registered 40/40 frames (100.0 % < 101 %)" in msg and "Try overlap" in msg and "COLMAP log" in msg
 
 
+def test_frames_registered_to_the_keyframes_are_adjusted_with_the_model(tiny_copy):
+    """tiny with every second frame mapped, the other 20 registered by absolute pose and then adjusted with the
+    model (``final_ba_iterations``): every frame is in the written model with observations of its own, and the
+    poses hold the reconstruction bars against the truth."""
+    p = tiny_copy({"sfm": {"keyframe_step": 2, "final_ba_iterations": 1}})
+    p.run(until="cloud")
+    report = json.loads((p.layout.sfm / "report.json").read_text())
+    timing = json.loads((p.layout.sfm / "timing.json").read_text())["timing_s"]
+    assert report["keyframes"] == 20 and report["registered_by_absolute_pose"] >= 18 and "final_ba_s" in timing
+    rec = colmap.read_model(p.layout.sfm / "model")
+    assert rec.num_reg_images() == 40 and min(im.num_points3D for im in rec.images.values()) >= 30
+    e = quality.reconstruction(p.layout)
+    assert e["registered_fraction"] >= 0.98 and e["camera_error_sim3_pct_of_path"] <= 0.5
+    assert abs(e["scale_error_pct"]) <= 2.0 and e["ground_normal_error_deg"] <= 1.0
+
+
 def test_no_feature_is_extracted_inside_a_detection_box(tiny_build):
     """The boxes mask SIFT: vehicles, moving or parked, give no keypoints, so no matches and no points."""
     from aatrack_build import vehicle_mask
