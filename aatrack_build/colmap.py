@@ -314,13 +314,16 @@ def adjust_with_registered(db: Path, rec: pycolmap.Reconstruction, registered: d
     """Add the images ``register_to_model`` registered to ``rec``, at their poses, with their inliers within
     ``max_error_px`` of the model's points as observations (the incremental mapper's own filter), then adjust every
     pose, point and the focal length (and the radial term with ``refine_extra``) together for at most ``iterations``
-    (Ceres, one thread, a Cauchy loss: the inliers were taken at 12 px). Returns the observations added."""
+    (Ceres, one thread, a Cauchy loss: the inliers were taken at 12 px). An image ``rec`` already holds (a keyframe
+    the mapper left unregistered) is not added and keeps its registered pose. Returns the observations added."""
     cam_id = next(iter(rec.cameras))
     cam = rec.cameras[cam_id]
     added = 0
     with pycolmap.Database.open(str(db)) as d:
         ids = {im.name: im.image_id for im in d.read_all_images()}
         for n, e in registered.items():
+            if rec.exists_image(ids[n]):
+                continue
             xy = d.read_keypoints(ids[n])[:, :2].astype(float)
             T = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(e["qvec"])[[1, 2, 3, 0]]), np.asarray(e["tvec"]))
             rec.add_image_with_trivial_frame(pycolmap.Image(name=n, keypoints=xy, camera_id=cam_id, image_id=ids[n]),

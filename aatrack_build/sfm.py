@@ -304,11 +304,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                                                   refined and cfg.refine_distortion)
         timing["final_ba_s"] = time.time() - t0
         info(f"  sfm: the {len(extra)} registered frames added with {n_obs} observations and adjusted with the model")
-        extra = {}
     if rec is None:
         raise StageError(f"sfm found no model for {m.name} ({len(names)} frames): too little overlap or texture; "
                          f"try a larger overlap, more features (max_features), or check the frames. COLMAP log: {log}")
-    ps = {**colmap.poses(rec), **extra}
+    ps = {**extra, **colmap.poses(rec)}  # the model's poses first: the adjusted ones where frames were added
     cam = next(iter(rec.cameras.values()))
     focal = float(cam.params[0])
     with colmap.log_to(log):
