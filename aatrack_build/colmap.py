@@ -309,13 +309,34 @@ def register_to_model(db: Path, rec: pycolmap.Reconstruction, names: list[str], 
     return out
 
 
+def spread_subset(xy: np.ndarray, k: int, width: int, height: int) -> np.ndarray:
+    """Indices of at most ``k`` of the image points ``xy`` (N x 2) spread over the image: a grid of about k / 2
+    cells of the image's aspect, the first point of every cell taken, then every cell's second, and so on (within a
+    cell, in the order given). Sorted; all of them when N <= k."""
+    n = len(xy)
+    if n <= k:
+        return np.arange(n)
+    nx = max(1, round(np.sqrt(k / 2 * width / height)))
+    ny = max(1, round(np.sqrt(k / 2 * height / width)))
+    cx = np.clip((xy[:, 0] * nx / width).astype(int), 0, nx - 1)
+    cy = np.clip((xy[:, 1] * ny / height).astype(int), 0, ny - 1)
+    cell = cy * nx + cx
+    order = np.argsort(cell, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(cell[order]) != 0])
+    rank = np.empty(n, int)
+    rank[order] = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))  # a point's place in its cell
+    return np.sort(np.lexsort((np.arange(n), rank))[:k])
+
+
 def adjust_with_registered(db: Path, rec: pycolmap.Reconstruction, registered: dict[str, dict], iterations: int,
-                           refine_focal: bool, refine_extra: bool, max_error_px: float = 4.0) -> int:
+                           refine_focal: bool, refine_extra: bool, max_error_px: float = 4.0,
+                           max_observations: int = 0) -> int:
     """Add the images ``register_to_model`` registered to ``rec``, at their poses, with their inliers within
-    ``max_error_px`` of the model's points as observations (the incremental mapper's own filter), then adjust every
-    pose, point and the focal length (and the radial term with ``refine_extra``) together for at most ``iterations``
-    (Ceres, one thread, a Cauchy loss: the inliers were taken at 12 px). An image ``rec`` already holds (a keyframe
-    the mapper left unregistered) is not added and keeps its registered pose. Returns the observations added."""
+    ``max_error_px`` of the model's points as observations (the incremental mapper's own filter), at most
+    ``max_observations`` of them an image spread over it (``spread_subset``; 0: all), then adjust every pose, point
+    and the focal length (and the radial term with ``refine_extra``) together for at most ``iterations`` (Ceres,
+    one thread, a Cauchy loss: the inliers were taken at 12 px). An image ``rec`` already holds (a keyframe the
+    mapper left unregistered) is not added and keeps its registered pose. Returns the observations added."""
     cam_id = next(iter(rec.cameras))
     cam = rec.cameras[cam_id]
     added = 0
@@ -329,16 +350,19 @@ def adjust_with_registered(db: Path, rec: pycolmap.Reconstruction, registered: d
             rec.add_image_with_trivial_frame(pycolmap.Image(name=n, keypoints=xy, camera_id=cam_id, image_id=ids[n]),
                                              T)
             feats = np.array(list(e["inliers"]), int)
-            pids = [e["inliers"][f] for f in feats]
-            X = np.array([rec.points3D[p].xyz for p in pids], float).reshape(-1, 3)
+            pids = np.array([e["inliers"][f] for f in feats], int)
+            X = np.array([rec.point3D(int(p)).xyz for p in pids], float).reshape(-1, 3)
             R = T.rotation.matrix()
             near = np.linalg.norm(cam.img_from_cam(X @ R.T + np.asarray(e["tvec"])) - xy[feats], axis=1) <= max_error_px
-            seen = set()
-            for f, p, ok in zip(feats, pids, near):
-                if ok and p not in seen:  # one observation of a point per image
-                    seen.add(p)
-                    rec.add_observation(p, pycolmap.TrackElement(ids[n], int(f)))
-                    added += 1
+            feats, pids = feats[near], pids[near]
+            first = np.sort(np.unique(pids, return_index=True)[1])  # one observation of a point per image
+            feats, pids = feats[first], pids[first]
+            if max_observations:
+                keep = spread_subset(xy[feats], max_observations, cam.width, cam.height)
+                feats, pids = feats[keep], pids[keep]
+            for f, p in zip(feats.tolist(), pids.tolist()):
+                rec.add_observation(p, pycolmap.TrackElement(ids[n], f))
+            added += len(feats)
     o = pycolmap.BundleAdjustmentOptions()
     o.refine_focal_length = refine_focal
     o.refine_extra_params = refine_extra

@@ -164,15 +164,33 @@ class Config:
     sequence are mapped as those are; a sequence shorter than twice that maps every frame, as before."""
     final_ba_iterations: int = 0
     """With keyframes: add the frames registered by absolute pose to the model, their inliers within 4 px as
-    observations, and adjust every pose, point and the focal length together for at most this many iterations
-    (``colmap.adjust_with_registered``); 0 skips it. Off: it makes the model more accurate but costs twice the
-    mapping it follows. seq0 and seq1 rebuilt from SfM with 1 iteration (their cached features and matches, side by
-    side, ``[stages.sfm] final_ba_iterations = 1`` in manifests extending them), without -> with: camera error
-    0.0191 -> 0.0152 and 0.0144 -> 0.0107 % of the path (mapping every frame of seq0: 0.0177), scale -0.182 ->
-    -0.172 and -0.157 -> -0.144 %, occlusion F1 0.901 -> 0.903 and 0.902 -> 0.910, every check passing; seq0's
-    adjustment took 137 s where mapping the keyframes and registering the rest took 72 s. A throwaway script on the
-    same databases: 5 iterations gave seq0 0.0146 % in 219 s; on seq1 one iteration without the Cauchy loss and
-    the 4 px filter made the error worse (0.0144 -> 0.0187 %)."""
+    observations (at most ``final_ba_max_observations`` a frame), and adjust every pose, point and the focal length
+    together for at most this many iterations (``colmap.adjust_with_registered``); 0 skips it. A registered frame's
+    pose was fitted to the keyframes' points alone; adjusted together, the frames between the keyframes hold the
+    points too. Off: it lowers the camera error everywhere measured, but the occlusion flags move with any change
+    of the poses, by about 0.01 in F1, and seq0 and seq1 sit at that bar (0.90). With 300 observations a frame
+    (seq0 and seq1 rebuilt from SfM on hard-linked copies of a fresh build, ``aatrack build seq0 seq1 --root COPY
+    --force sfm --until tracks --jobs 2`` with this on), without -> with: camera error 0.0190 -> 0.0158 and 0.0144
+    -> 0.0141 % of the path, scale -0.182 -> -0.171 and -0.157 -> -0.153 %, occlusion F1 0.9014 -> 0.8991 and
+    0.9019 -> 0.8942 (under the bar: 14 and 14 rows' depth evidence changed, at the ends of occlusions), the rest
+    within 0.04 points; the adjustment took 24.6 and 16.9 s against 126.8 and 139.4 s of mapping and registering.
+    Rebuilt the same way with one iteration and every inlier (``final_ba_max_observations = 0``; seq0 and seq1, their cached features and
+    matches, side by side, ``[stages.sfm] final_ba_iterations = 1`` in manifests extending them), without -> with:
+    camera error 0.0191 -> 0.0152 and 0.0144 -> 0.0107 % of the path (mapping every frame of seq0: 0.0177), scale
+    -0.182 -> -0.172 and -0.157 -> -0.144 %, occlusion F1 0.901 -> 0.903 and 0.902 -> 0.910, every check passing,
+    but seq0's adjustment took 137 s where mapping the keyframes and registering the rest took 72 s. Held out
+    (sweep_5000, 887 frames, nothing chosen on it): 0.0158 -> 0.0130 %. A throwaway script on the same databases:
+    5 iterations gave seq0 0.0146 % in 219 s; on seq1 one iteration without the Cauchy loss and the 4 px filter
+    made the error worse (0.0144 -> 0.0187 %)."""
+    final_ba_max_observations: int = 300
+    """... the most observations a registered frame adds, spread over the image (``colmap.spread_subset``, a grid
+    of about half as many cells); 0 adds every inlier. A pose is held by a few hundred points across the image, and
+    the adjustment's cost grows with every observation. Chosen on seq0's keyframe model (a throwaway script, one
+    iteration, without -> with): every inlier 0.0190 -> 0.0152 % of the path with 929 thousand observations in
+    128 s of adjustment; 500 spread 0.0155 % in 40 s; 300 spread 0.0158 % in 25 s; 150 spread 0.0170 % in 20 s;
+    300 taken evenly in feature order, not spread, 0.0173 % in 29 s. Reported on the others with 300 spread against
+    every inlier: seq1 0.0144 -> 0.0141 (every inlier 0.0107) % in 20 s (49 s), sweep_5000 0.0158 -> 0.0154
+    (0.0130) % in 27 s (41 s); its 640 x 360 frames hold fewer inliers, so the cap trims less there."""
     keyframes_min_registered: float = 0.98
     """... the check's bar on the registered fraction."""
     seed: int = 0
@@ -300,8 +318,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if rec is not None and extra and cfg.final_ba_iterations > 0:
         t0 = time.time()
         with colmap.log_to(log):
-            n_obs = colmap.adjust_with_registered(db, rec, extra, cfg.final_ba_iterations, refined,
-                                                  refined and cfg.refine_distortion)
+            n_obs = adjust_registered(cfg, db, rec, extra, refined)
         timing["final_ba_s"] = time.time() - t0
         info(f"  sfm: the {len(extra)} registered frames added with {n_obs} observations and adjusted with the model")
     if rec is None:
@@ -545,6 +562,16 @@ def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, subset: list[str], 
     for _ in bar:
         pass
     return models
+
+
+def adjust_registered(cfg: Config, db: Path, rec, extra: dict, refined: bool) -> int:
+    """The final adjustment of the frames registered to ``rec`` (``final_ba_iterations``); ``refined``: the focal
+    length (and radial term) are refined. Returns the observations added."""
+    from . import colmap
+
+    return colmap.adjust_with_registered(db, rec, extra, cfg.final_ba_iterations, refined,
+                                         refined and cfg.refine_distortion,
+                                         max_observations=cfg.final_ba_max_observations)
 
 
 def map_options(cfg: Config, refine_focal: bool, image_names: tuple[str, ...] = ()):

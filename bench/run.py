@@ -227,16 +227,19 @@ def _sfm_once(names, image_dir, work: Path, cfg, params, truth_centres, masks: P
 
 def _map_and_register(cfg, db: Path, image_dir: Path, work: Path, names: list[str], step: int):
     """The stage's mapping on a matched database: the keyframes ``step`` apart mapped, the other frames registered
-    to the model by absolute pose; (the model, camera centres by image name)."""
+    to the model by absolute pose and adjusted with it (``sfm.Config.final_ba_iterations``); (the model, camera
+    centres by image name)."""
     from aatrack_build import colmap, sfm
 
     keys = sfm.keyframes(names, step)
     rec, _ = colmap.largest(sfm._map(cfg, db, image_dir, work, keys, len(names), cfg.refine_focal))
-    centres = {k: v["centre"] for k, v in (colmap.poses(rec) if rec else {}).items()}
+    ps = colmap.poses(rec) if rec else {}
     if rec and len(keys) < len(names):
-        centres.update({k: v["centre"] for k, v in colmap.register_to_model(
-            db, rec, [n for n in names if n not in centres], cfg.seed).items()})
-    return rec, centres
+        extra = colmap.register_to_model(db, rec, [n for n in names if n not in ps], cfg.seed)
+        if extra and cfg.final_ba_iterations > 0:
+            sfm.adjust_registered(cfg, db, rec, extra, cfg.refine_focal)
+        ps = {**extra, **colmap.poses(rec)}
+    return rec, {k: v["centre"] for k, v in ps.items()}
 
 
 def _bench_sequences() -> list:

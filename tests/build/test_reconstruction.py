@@ -11,7 +11,7 @@ import shutil
 import numpy as np
 import pytest
 
-from aatrack_build import colmap, quality
+from aatrack_build import colmap, quality, sfm
 from aatrack_build.pipeline import Pipeline
 from aatrack_core import schema
 from aatrack_core.errors import StageError
@@ -99,16 +99,34 @@ def test_frames_registered_to_the_keyframes_are_adjusted_with_the_model(tiny_cop
     """tiny with every second frame mapped, the other 20 registered by absolute pose and then adjusted with the
     model (``final_ba_iterations``): every frame is in the written model with observations of its own, and the
     poses hold the reconstruction bars against the truth."""
-    p = tiny_copy({"sfm": {"keyframe_step": 2, "final_ba_iterations": 1}})
+    p = tiny_copy({"sfm": {"keyframe_step": 2, "final_ba_iterations": 1, "final_ba_max_observations": 80}})
     p.run(until="cloud")
     report = json.loads((p.layout.sfm / "report.json").read_text())
     timing = json.loads((p.layout.sfm / "timing.json").read_text())["timing_s"]
     assert report["keyframes"] == 20 and report["registered_by_absolute_pose"] >= 18 and "final_ba_s" in timing
     rec = colmap.read_model(p.layout.sfm / "model")
     assert rec.num_reg_images() == 40 and min(im.num_points3D for im in rec.images.values()) >= 30
+    keys = set(sfm.keyframes(sorted(im.name for im in rec.images.values()), 2))
+    added = [im.num_points3D for im in rec.images.values() if im.name not in keys]
+    assert len(added) >= 18 and max(added) <= 80  # at most the cap each, spread over the image
     e = quality.reconstruction(p.layout)
     assert e["registered_fraction"] >= 0.98 and e["camera_error_sim3_pct_of_path"] <= 0.5
     assert abs(e["scale_error_pct"]) <= 2.0 and e["ground_normal_error_deg"] <= 1.0
+
+
+def test_the_observations_a_registered_frame_adds_are_spread_over_the_image():
+    """Half the points crowd one corner: the subset takes every cell's first point before any cell's second, so
+    the corner gets no more than its share."""
+    rng = np.random.default_rng(0)
+    xy = np.r_[rng.uniform([0, 0], [960, 540], (500, 2)), rng.uniform([0, 0], [60, 60], (500, 2))]
+    keep = colmap.spread_subset(xy, 300, 960, 540)
+    assert len(keep) == 300 and len(set(keep.tolist())) == 300 and (np.diff(keep) > 0).all()
+    cell = (xy[keep, 1] * 9 // 540).astype(int) * 16 + (xy[keep, 0] * 16 // 960).astype(int)  # a 16 x 9 grid
+    counts = np.bincount(cell, minlength=144)
+    occupied = np.bincount((xy[:, 1] * 9 // 540).astype(int) * 16 + (xy[:, 0] * 16 // 960).astype(int), minlength=144)
+    assert counts.max() - counts[occupied >= counts.max()].min() <= 1  # cells with points to give are level
+    assert (xy[keep, 0] < 60).mean() < 0.1  # the corner's 500 of 1000 points give under a tenth
+    assert colmap.spread_subset(xy[:200], 300, 960, 540).tolist() == list(range(200))
 
 
 def test_no_feature_is_extracted_inside_a_detection_box(tiny_build):
