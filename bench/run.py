@@ -273,7 +273,8 @@ def sfm_vs_exhaustive() -> dict:
     73 frames after 57 minutes here. So the defaults run in a child process that is stopped once they have taken
     BENCH_EXHAUSTIVE_MAX_RATIO (default 30, the goal) times ours: ``time_ratio`` is then at least that
     (``time_ratio_is_lower_bound``), with the phases they finished. A line is printed as each phase ends.
-    ``time_ratio`` is the defaults' seconds over ours, the worse of the two sequences."""
+    ``time_ratio`` is the defaults' seconds over ours, the worse of the two sequences; a sequence where ours
+    registers fewer frames than the stage accepts (``sfm.Config.min_registered_fraction``) has none, and says so."""
     import os
 
     import numpy as np
@@ -301,12 +302,18 @@ def sfm_vs_exhaustive() -> dict:
             row["colmap_defaults_exhaustive"] = _sfm_bounded(names, p.layout.images, Path(d) / "b", truth, size,
                                                               budget)
         theirs = row["colmap_defaults_exhaustive"]
-        row["time_ratio"] = round(theirs["total_s"] / row["ours"]["total_s"], 2)
+        if row["ours"]["registered_fraction"] < cfg.min_registered_fraction:  # the stage would fail: no ratio
+            row["time_ratio"] = None
+            row["no_ratio_because"] = (f"ours registered {row['ours']['registered_fraction']:.0%}, under the stage's "
+                                       f"{cfg.min_registered_fraction:.0%}")
+        else:
+            row["time_ratio"] = round(theirs["total_s"] / row["ours"]["total_s"], 2)
         row["time_ratio_is_lower_bound"] = "stopped_after_s" in theirs
         print(f"  {seq}: {row}", file=sys.stderr, flush=True)
         rows[seq] = row
     out.update(rows)
-    worst = min(rows.values(), key=lambda r: r["time_ratio"])
+    rated = [r for r in rows.values() if r["time_ratio"] is not None]
+    worst = min(rated, key=lambda r: r["time_ratio"]) if rated else {"time_ratio": None, "time_ratio_is_lower_bound": False}
     out["time_ratio"] = worst["time_ratio"]
     out["time_ratio_is_lower_bound"] = worst["time_ratio_is_lower_bound"]
     return out
