@@ -190,7 +190,8 @@ class Config:
     128 s of adjustment; 500 spread 0.0155 % in 40 s; 300 spread 0.0158 % in 25 s; 150 spread 0.0170 % in 20 s;
     300 taken evenly in feature order, not spread, 0.0173 % in 29 s. Reported on the others with 300 spread against
     every inlier: seq1 0.0144 -> 0.0141 (every inlier 0.0107) % in 20 s (49 s), sweep_5000 0.0158 -> 0.0154
-    (0.0130) % in 27 s (41 s); its 640 x 360 frames hold fewer inliers, so the cap trims less there."""
+    (0.0130) % in 27 s (41 s), held-out seed 5003 at 887 frames (a hover) 0.0252 -> 0.0191 (0.0194) % in 14 s (18 s);
+    their 640 x 360 frames hold fewer inliers, so the cap trims less there."""
     keyframes_min_registered: float = 0.98
     """... the check's bar on the registered fraction."""
     seed: int = 0
