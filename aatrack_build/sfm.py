@@ -174,14 +174,14 @@ class Config:
     -> 0.0141 % of the path, scale -0.182 -> -0.171 and -0.157 -> -0.153 %, occlusion F1 0.9014 -> 0.8991 and
     0.9019 -> 0.8942 (under the bar: 14 and 14 rows' depth evidence changed, at the ends of occlusions), the rest
     within 0.04 points; the adjustment took 24.6 and 16.9 s against 126.8 and 139.4 s of mapping and registering.
-    Rebuilt the same way with one iteration and every inlier (``final_ba_max_observations = 0``; seq0 and seq1, their cached features and
-    matches, side by side, ``[stages.sfm] final_ba_iterations = 1`` in manifests extending them), without -> with:
-    camera error 0.0191 -> 0.0152 and 0.0144 -> 0.0107 % of the path (mapping every frame of seq0: 0.0177), scale
-    -0.182 -> -0.172 and -0.157 -> -0.144 %, occlusion F1 0.901 -> 0.903 and 0.902 -> 0.910, every check passing,
-    but seq0's adjustment took 137 s where mapping the keyframes and registering the rest took 72 s. Held out
-    (sweep_5000, 887 frames, nothing chosen on it): 0.0158 -> 0.0130 %. A throwaway script on the same databases:
-    5 iterations gave seq0 0.0146 % in 219 s; on seq1 one iteration without the Cauchy loss and the 4 px filter
-    made the error worse (0.0144 -> 0.0187 %)."""
+    Rebuilt the same way with one iteration and every inlier (``final_ba_max_observations = 0``; seq0 and seq1,
+    their cached features and matches, side by side, ``[stages.sfm] final_ba_iterations = 1`` in manifests
+    extending them), without -> with: camera error 0.0191 -> 0.0152 and 0.0144 -> 0.0107 % of the path (mapping
+    every frame of seq0: 0.0177), scale -0.182 -> -0.172 and -0.157 -> -0.144 %, occlusion F1 0.901 -> 0.903 and
+    0.902 -> 0.910, every check passing, but seq0's adjustment took 137 s where mapping the keyframes and
+    registering the rest took 72 s. On sweep_5000 (887 frames; a tune-half seed, but nothing here was chosen on
+    it): 0.0158 -> 0.0130 %. A throwaway script on the same databases: 5 iterations gave seq0 0.0146 % in 219 s;
+    on seq1 one iteration without the Cauchy loss and the 4 px filter made the error worse (0.0144 -> 0.0187 %)."""
     final_ba_max_observations: int = 300
     """... the most observations a registered frame adds, spread over the image (``colmap.spread_subset``, a grid
     of about half as many cells); 0 adds every inlier. A pose is held by a few hundred points across the image, and

@@ -313,7 +313,8 @@ def sfm_vs_exhaustive() -> dict:
         rows[seq] = row
     out.update(rows)
     rated = [r for r in rows.values() if r["time_ratio"] is not None]
-    worst = min(rated, key=lambda r: r["time_ratio"]) if rated else {"time_ratio": None, "time_ratio_is_lower_bound": False}
+    worst = (min(rated, key=lambda r: r["time_ratio"]) if rated
+             else {"time_ratio": None, "time_ratio_is_lower_bound": False})
     out["time_ratio"] = worst["time_ratio"]
     out["time_ratio_is_lower_bound"] = worst["time_ratio_is_lower_bound"]
     return out
