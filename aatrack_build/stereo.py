@@ -36,6 +36,17 @@ class StereoParams:
     higher than the depth stage's ``min_height_m`` above the ground)."""
     block: int = 5
     """SGBM block size (odd, pixels of the working image)."""
+    max_stretch: float = 5.0
+    """The rectified image holds the pixels of frame i that it stretches at most this many times (see
+    ``_rectifier``); past it a rectified block spans a single one of the frame's pixels, and the pixels lie next to
+    the epipole, where depth from disparity is ill-conditioned. Chosen on the tune half of the first sweep (a
+    throwaway harness that reruns the depth and tracks stages on the builds): occlusion F1 of 5002 / 5004 / 5006
+    read 0.894 / 0.975 / 0.942 at 3, 0.894 / 0.981 / 0.934 at 5, 0.894 / 0.969 / 0.938 at 8; structure marked on
+    5004, the worst, 80.5 / 81.9 / 84.6 %; SGBM's time on 5004, 0.09 / 0.32 / 0.55 s a pair (0.15 s before)."""
+    max_area: float = 6.0
+    """The rectified image holds at most this many times the working image's pixels (SGBM's time and memory grow
+    with it); the focal length shrinks past it. On the first sweep and seq0/seq1 the median pair needs 2-5.6 and
+    the largest 8.7."""
 
 
 def partner(i: int, C: np.ndarray, axes: np.ndarray, reg: np.ndarray, range_m: float, p: StereoParams) -> int | None:
@@ -57,27 +68,45 @@ def partner(i: int, C: np.ndarray, axes: np.ndarray, reg: np.ndarray, range_m: f
 
 
 def _rectifier(K: np.ndarray, Ri: np.ndarray, Ci: np.ndarray, Cj: np.ndarray, size: tuple[int, int],
-               max_area: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], float]:
+               max_stretch: float, max_area: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], float] | None:
     """A rectified camera shared by both frames: x along the baseline (so disparities run along rows and frame
-    i is the left image), z as close to frame i's optical axis as that allows, a principal point and size that
-    hold all of frame i's image. Returns R_rect (world -> rectified), K_rect, the homography of frame i, the
-    size and the baseline. (OpenCV's stereoRectify keeps only part of the image when the baseline has a large
-    component along the optical axis, as on a forward flight with the camera pitched down.)"""
+    i is the left image), z as close to frame i's optical axis as that allows. Returns R_rect (world ->
+    rectified), K_rect, the homography of frame i, the size and the baseline; None when no pixel of frame i
+    rectifies within ``max_stretch`` (a baseline along the optical axis).
+
+    Its focal length squeezes none of frame i's pixels (the least stretched one keeps its size), and the image
+    holds the pixels it stretches at most ``max_stretch`` times. A baseline with a large component along the
+    optical axis, as on a forward flight with the camera pitched down, puts the epipole in or near the image:
+    the pixels round it stretch without bound (their disparity goes to zero, and their depth is ill-conditioned
+    anyway) and some rays of frame i point behind the rectified camera. Bounds taken over all of frame i then
+    shrank the focal length to fit (on sweep seed 5004 to 0.02-0.6 of frame i's), so that SGBM's block, and the
+    halo it puts beside a canopy, covered up to fifty times as many of frame i's pixels. (OpenCV's stereoRectify
+    keeps only part of the image in that case too, by its own rule.)"""
     b = Cj - Ci
     B = float(np.linalg.norm(b))
     x = b / B
     z0 = Ri[2]
     z = z0 - (z0 @ x) * x
+    if np.linalg.norm(z) < 1e-3:  # the baseline along the optical axis: no rectified camera sees frame i
+        return None
     z /= np.linalg.norm(z)
     y = np.cross(z, x)
     Rr = np.stack([x, y, z])
     W, H = size
-    corners = np.array([[0, 0], [W, 0], [0, H], [W, H], [W / 2, 0], [W / 2, H], [0, H / 2], [W, H / 2]], float)
-    rays = np.column_stack([(corners[:, 0] - K[0, 2]) / K[0, 0], (corners[:, 1] - K[1, 2]) / K[1, 1], np.ones(8)])
-    d = rays @ Ri @ Rr.T  # directions in the rectified frame
-    p = d[:, :2] / d[:, 2:]
-    lo, hi = p.min(0), p.max(0)
-    f = float(K[0, 0])
+    M = Rr @ Ri.T @ np.linalg.inv(K)  # frame i's pixel -> direction in the rectified frame
+    u, v = np.meshgrid(np.linspace(0, W, 41), np.linspace(0, H, 23))
+    d = np.column_stack([u.ravel(), v.ravel(), np.ones(u.size)]) @ M.T
+    front = d[:, 2] > 1e-6 * np.linalg.norm(d, axis=1)
+    dz = np.where(front, d[:, 2], 1.0)
+    p = d[:, :2] / dz[:, None]
+    # the Jacobian of p by frame i's pixel, and its singular values (stretch per pixel, before the focal length)
+    J = (M[None, :2, :2] * dz[:, None, None] - d[:, :2, None] * M[None, 2:3, :2]) / dz[:, None, None] ** 2
+    sv = np.linalg.svd(J, compute_uv=False)
+    f = 1.0 / sv[front, 1].min()
+    keep = front & (f * sv[:, 0] <= max_stretch)
+    if not keep.any():
+        return None
+    lo, hi = p[keep].min(0), p[keep].max(0)
     area = (hi - lo).prod() * f * f
     if area > max_area:
         f *= np.sqrt(max_area / area)
@@ -104,7 +133,11 @@ def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj
     gi = cv2.resize(cv2.cvtColor(img_i, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_AREA)
     gj = cv2.resize(cv2.cvtColor(img_j, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_AREA)
     Ci, Cj = -Ri.T @ ti, -Rj.T @ tj
-    Rr, Kr, Hi, out, B = _rectifier(Ks, Ri, Ci, Cj, size, 2.5 * size[0] * size[1])
+    nan = np.full(len(uv), np.nan, np.float32)
+    rect = _rectifier(Ks, Ri, Ci, Cj, size, p.max_stretch, p.max_area * size[0] * size[1])
+    if rect is None:
+        return nan, nan
+    Rr, Kr, Hi, out, B = rect
     Hj = Kr @ Rr @ Rj.T @ np.linalg.inv(Ks)
     r1 = cv2.warpPerspective(gi, Hi, out, flags=cv2.INTER_LINEAR)
     r2 = cv2.warpPerspective(gj, Hj, out, flags=cv2.INTER_LINEAR)

@@ -13,6 +13,19 @@ from aatrack_core import schema
 from aatrack_core.geometry import intrinsics_matrix, project
 
 
+def _scales(H, uv):
+    """The singular values of the homography's Jacobian at pixels uv (rectified pixels per pixel), and where
+    they land."""
+
+    def warp(u):
+        q = np.column_stack([u, np.ones(len(u))]) @ H.T
+        return q[:, :2] / q[:, 2:], q[:, 2]
+
+    p0, w = warp(uv)
+    J = np.stack([warp(uv + [1e-3, 0])[0] - p0, warp(uv + [0, 1e-3])[0] - p0], -1) / 1e-3
+    return np.linalg.svd(J, compute_uv=False), p0, w > 0
+
+
 def test_rectification_puts_both_views_on_one_row_even_for_a_forward_baseline():
     K = intrinsics_matrix(300.0, 300.0, 320.0, 180.0)
     Ri = rotation(0.3, np.deg2rad(45))  # pitched 45 degrees down, flying along its heading: baseline half along z
@@ -23,7 +36,8 @@ def test_rectification_puts_both_views_on_one_row_even_for_a_forward_baseline():
     X = Ci + 40 * Ri[2] + rng.normal(0, 6, (200, 3))  # points around the view's centre
     ui, zi = project(K, Ri, ti, X)
     uj, _ = project(K, Rj, tj, X)
-    Rr, Kr, Hi, size, B = stereo._rectifier(K, Ri, Ci, Cj, (640, 360), 2.5 * 640 * 360)
+    p = stereo.StereoParams()
+    Rr, Kr, Hi, size, B = stereo._rectifier(K, Ri, Ci, Cj, (640, 360), p.max_stretch, p.max_area * 640 * 360)
     Hj = Kr @ Rr @ Rj.T @ np.linalg.inv(K)
 
     def warp(H, u):
@@ -36,7 +50,44 @@ def test_rectification_puts_both_views_on_one_row_even_for_a_forward_baseline():
     np.testing.assert_allclose(a[:, 0] - b[:, 0], Kr[0, 0] * B / Zr, rtol=1e-9)  # disparity > 0: frame i is left
     assert B == np.linalg.norm(Cj - Ci)
     inside = (ui[:, 0] >= 0) & (ui[:, 0] < 640) & (ui[:, 1] >= 0) & (ui[:, 1] < 360)
-    assert inside.sum() > 50 and ((a[inside] >= -1) & (a[inside] <= np.array(size) + 1)).all()  # all of frame i kept
+    sv, _, _ = _scales(Hi, ui)
+    held = inside & (sv[:, 0] < 0.9 * p.max_stretch)  # the points the rectified image must hold
+    assert held.sum() > 50 and ((a[held] >= -1) & (a[held] <= np.array(size) + 1)).all()
+
+
+def test_rectification_squeezes_no_pixel_and_holds_those_it_stretches_little():
+    """A baseline 0.9 along the optical axis (sweep seed 5004's orbit pairs read 0.83-0.95): some of frame i's rays
+    point behind the rectified camera and the epipole lies near the image. Bounds over all of frame i shrank
+    the focal length there to 0.02-0.6 of frame i's; now no pixel is squeezed, and every pixel stretched at most
+    ``max_stretch`` times is held."""
+    K = intrinsics_matrix(300.0, 300.0, 320.0, 180.0)
+    Ri = rotation(0.0, np.deg2rad(30))  # 30 degrees below the horizon
+    Ci = np.array([0.0, 0.0, 30.0])
+    Cj = Ci + 3.0 * Ri[2] + 1.45 * Ri[0]  # 0.9 of the baseline along the axis
+    assert abs(np.linalg.norm(Cj - Ci) * 0.9 - 3.0) < 0.05
+    p = stereo.StereoParams()
+    Rr, Kr, Hi, size, B = stereo._rectifier(K, Ri, Ci, Cj, (640, 360), p.max_stretch, p.max_area * 640 * 360)
+    u, v = np.meshgrid(np.arange(0, 640, 8) + 0.5, np.arange(0, 360, 8) + 0.5)
+    uv = np.column_stack([u.ravel(), v.ravel()])
+    sv, q, front = _scales(Hi, uv)
+    assert (~front).sum() > 50  # the case is provoked: rays behind the rectified camera
+    held = front & (q >= 0).all(1) & (q[:, 0] < size[0]) & (q[:, 1] < size[1])
+    assert sv[held, 1].min() > 0.99  # squeezed nowhere
+    assert held[front & (sv[:, 0] < 0.9 * p.max_stretch)].all()
+    assert 0.2 < held.mean() < 0.9
+    assert size[0] * size[1] <= p.max_area * 640 * 360 + 2 * sum(size)
+
+
+def test_a_baseline_along_the_optical_axis_gives_no_depth():
+    """Flying straight along the view: no rectification exists, and stereo says so with NaN, not an error."""
+    K = intrinsics_matrix(300.0, 300.0, 320.0, 180.0)
+    Ri = rotation(0.0, np.deg2rad(30))
+    Ci = np.array([0.0, 0.0, 30.0])
+    Cj = Ci + 3.0 * Ri[2]
+    img = np.full((360, 640, 3), 128, np.uint8)
+    uv = np.array([[320.0, 180.0], [100.0, 300.0]])
+    z, sig = stereo.depth_at(img, img, K, Ri, -Ri @ Ci, Ri, -Ri @ Cj, uv, stereo.StereoParams())
+    assert np.isnan(z).all() and np.isnan(sig).all()
 
 
 def test_stereo_depth_of_the_tiny_sequence_against_its_truth(tiny_build):
