@@ -6,6 +6,10 @@ STAMP  := $(VENV)/.installed
 # --no-compile: byte-compiling every installed module took 29 of the install's 45 s here; Python compiles the
 # modules a command imports on their first import instead (once: the .pyc files are written into the venv).
 PIP    := pip install --quiet --no-compile
+# An environment that sets PYTHONDONTWRITEBYTECODE would have every process compile every module it imports, each
+# time: the tests start a few hundred (builds, pools, cluster workers), and generating tiny took 22.6-24.8 s that
+# way against 14.4-16.8 s with the .pyc files written (`aatrack build tiny --until synth`, fresh roots).
+unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: venv dataset test bench sweep clean ray
 

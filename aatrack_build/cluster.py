@@ -29,7 +29,8 @@ from aatrack_core.ui import console, info
 
 def cpus_of(p, name: str) -> int:
     """CPUs a stage asks for: the threads its config gives it (SfM extracts and matches on ``threads``, two by
-    default, and maps on one), one for a stage without such a setting (``build`` caps it at the largest node)."""
+    default, and maps on one; the depth stage matches its stereo pairs on ``threads``), one for a stage without such
+    a setting (``build`` caps it at the largest node)."""
     return max(int(getattr(p.config(name), "threads", 1)), 1)
 
 

@@ -25,6 +25,7 @@ import json
 import os
 import shutil
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -120,6 +121,9 @@ class Config:
     or the longer of two built side by side once the shorter is done. seq1's stage alone, one against two
     processes, two rounds: 136.1 / 119.7 s against 112.6 / 96.2 s (1.2x: the stereo fusion before the baking stays
     in one process, and Open3D's ray casting used both cores already), the same bytes."""
+    threads: int = 2
+    """Threads for the stereo pairs of the structure fusion (each pair is independent and OpenCV's matcher releases
+    the interpreter, so the voxels are the same on any count; ``--ray`` gives the stage this many CPUs)."""
     stereo_height_margin_m: float = 2.0
     """Stereo structure is no higher than the sparse cloud's tallest (99.5th percentile) plus this: a false match
     with a large disparity floats a voxel between the camera and the scene (on a generated hover at 40 m, voxels
@@ -359,8 +363,9 @@ class StereoStructure:
         frames = [i for i in range(len(self.names)) if self.reg[i]]
         use = frames[:: max(1, int(np.ceil(len(frames) / self.cfg.stereo_max_frames)))]
         Z, SIG, pts, who = {}, {}, [], []
-        for i in progress(use, "stereo structure"):
-            z, sig, keep = self.stereo(i)
+        with ThreadPoolExecutor(max(1, self.cfg.threads)) as pool:
+            pairs = list(progress(pool.map(self.stereo, use), "stereo structure", total=len(use)))
+        for i, (z, sig, keep) in zip(use, pairs):
             Z[i], SIG[i] = z.astype(np.float32), sig.astype(np.float32)
             X = (self.rays[keep] * z[keep, None] - self.t[i]) @ self.R[i]
             pts.append(X), who.append(np.full(len(X), i))
@@ -414,26 +419,37 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     reg = [i for i, r in enumerate(poses["registered"]) if r]
     i0 = reg[0]
     K = intrinsics_matrix(poses["fx"][i0], poses["fy"][i0], poses["cx"][i0], poses["cy"][i0])
-    n_voxels = 0
-    if cfg.stereo:
-        top = float(np.percentile(S_h, 99.5)) if len(S_pts) >= 20 else np.inf
-        fused = StereoStructure(layout, m, frames, poses, K, cfg, max_height_m=top + cfg.stereo_height_margin_m,
-                                ground=ground)
-        Vv, Fv, n_voxels = fused.voxel_mesh()
-        V, F = np.vstack([V, Vv]).astype(np.float32), np.vstack([F, Fv + len(V)]).astype(np.int32)
-    baker = Baker(V, F, cfg, K, W, Hh, ground)
 
     from .pipeline import code_version
 
     work = layout.work("depth")
-    # maps baked before a kill are reused only under the same settings, inputs and code
-    settings = {k: v for k, v in asdict(cfg).items() if k != "workers"}  # the maps do not depend on it
+    # the stereo structure and the maps baked before a kill are reused only under the same settings, inputs and code
+    settings = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "threads")}  # they do not depend on them
     key = hashlib.sha256(json.dumps([settings, _sha(layout.poses), _sha(layout.points), _sha(layout.ground_plane),
+                                     _sha(layout.detections), _sha(layout.frames),
                                      code_version(sys.modules[__name__])]).encode()).hexdigest()
     if work.exists() and (not (work / "key").exists() or (work / "key").read_text() != key):
         shutil.rmtree(work)
-    (work / "maps").mkdir(parents=True, exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
     (work / "key").write_text(key)
+    n_voxels = 0
+    if cfg.stereo:
+        fused_file = work / "stereo_structure.npz"
+        if fused_file.exists():
+            with np.load(fused_file) as z:
+                Vv, Fv, n_voxels = z["V"], z["F"], int(z["n"])
+            info(f"  resuming: the stereo structure of {n_voxels} voxels already fused")
+        else:
+            top = float(np.percentile(S_h, 99.5)) if len(S_pts) >= 20 else np.inf
+            fused = StereoStructure(layout, m, frames, poses, K, cfg, max_height_m=top + cfg.stereo_height_margin_m,
+                                    ground=ground)
+            Vv, Fv, n_voxels = fused.voxel_mesh()
+            np.savez(work / ".stereo_structure.tmp.npz", V=Vv, F=Fv, n=n_voxels)
+            (work / ".stereo_structure.tmp.npz").replace(fused_file)
+        V, F = np.vstack([V, Vv]).astype(np.float32), np.vstack([F, Fv + len(V)]).astype(np.int32)
+    baker = Baker(V, F, cfg, K, W, Hh, ground)
+
+    (work / "maps").mkdir(parents=True, exist_ok=True)
     fracs = {}
     todo = [i for i in reg if not (work / "maps" / f"{i:06d}.npz").exists()]
     if len(todo) < len(reg):

@@ -225,6 +225,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         raise InputError(ann or m.path, f"manifest {m.path.name} expects {exp['frames']} frames, the selection has {report['frames']}")
     if "boxes" in exp and exp["boxes"] != report["boxes"]:
         raise InputError(ann or m.path, f"manifest {m.path.name} expects {exp['boxes']} boxes, the selection has {report['boxes']}")
+    report["annotations"] = _portable(report["annotations"], layout.dir)
     # validate both before publishing either
     schema.to_table(frames, schema.load("frames"), layout.frames)
     schema.to_table(dets, schema.load("detections"), layout.detections)
@@ -234,6 +235,17 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     info(f"  {report['frames']} frames, {report['boxes']} boxes in {len(report['videos'])} video(s); "
          f"{len(report['gaps_over_max'])} gap(s) over {cfg.max_gap_s} s")
     return layout.frames
+
+
+def _portable(path: str, folder: Path) -> str:
+    """A path inside the sequence's folder (a generated source's annotations) relative to it: the report is then the
+    same bytes wherever the build folder lies. Other paths as given."""
+    if not path:
+        return path
+    try:
+        return Path(path).resolve().relative_to(folder.resolve()).as_posix()
+    except ValueError:
+        return path
 
 
 __all__ = ["Config", "run", "outputs", "inputs", "read", "tables", "json"]

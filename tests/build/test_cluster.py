@@ -50,22 +50,24 @@ def _attempts(layout, stage) -> list[str]:
 
 
 def test_cluster_builds_have_the_local_checksums(cluster, tmp_path):
-    # one small random variant beside tiny, both scheduled at once; SfM on one thread, as tiny's, so that two
-    # builds can give the same bytes (two threads match in a varying order)
-    man = tmp_path / "rv.toml"
-    man.write_text('name = "rv"\n[source]\nkind = "synth"\n[synth]\nvariant = "random"\nseed = 6007\nframes = 40\n'
-                   'width = 320\nheight = 180\n[stages.sfm]\nthreads = 1\n[stages.check]\nenforce_truth = false\n')
-    ms = [mf.load("tiny"), mf.load(str(man))]
-    root = tmp_path / "b"  # the same build folder both times: reports name their paths
-    # Ray runs a one-CPU task with OMP_NUM_THREADS=1: the local reference too, so that OpenMP code runs alike
-    r = _build("tiny", man, "--root", root, OMP_NUM_THREADS="1")
+    # two small random variants, scheduled at once; SfM on one thread, as tiny's, so that two builds can give the
+    # same bytes (two threads match in a varying order). The local builds run side by side with the process's
+    # threads: no artifact names the build folder, and none depends on the threads OpenMP code is given (Ray gives
+    # a one-CPU task one)
+    ms = []
+    for name, seed, frames in (("rv", 6007, 40), ("rw", 6011, 32)):
+        man = tmp_path / f"{name}.toml"
+        man.write_text(f'name = "{name}"\n[source]\nkind = "synth"\n[synth]\nvariant = "random"\nseed = {seed}\n'
+                       f'frames = {frames}\nwidth = 320\nheight = 180\n[stages.sfm]\nthreads = 1\n'
+                       '[stages.check]\nenforce_truth = false\n')
+        ms.append(mf.load(str(man)))
+    r = _build(*(m.path for m in ms), "--root", tmp_path / "local", "--jobs", "2")
     assert r.returncode == 0, r.stderr[-2000:]
-    root.rename(tmp_path / "b_local")
-    r = _build("tiny", man, "--root", root, "--ray", cluster)
+    r = _build(*(m.path for m in ms), "--root", tmp_path / "ray", "--ray", cluster)
     assert r.returncode == 0, r.stderr[-2000:]
     for m in ms:
-        got = Pipeline(m, root)
-        want, have = _outputs(Pipeline(m, tmp_path / "b_local")), _outputs(got)
+        got = Pipeline(m, tmp_path / "ray")
+        want, have = _outputs(Pipeline(m, tmp_path / "local")), _outputs(got)
         assert have.keys() == want.keys()
         assert [k for k in have if have[k] != want[k]] == [], m.name
         assert all(len(_attempts(got.layout, s.name)) == 1 for s in got.stages())  # every stage ran once

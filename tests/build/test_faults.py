@@ -85,6 +85,8 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_artifacts(tiny_build, tmp_pa
     shutil.rmtree(p.layout.cache("sfm"), ignore_errors=True)  # extract again: the kill lands in matching or mapping
     _kill_during(tmp_path, stage, ready)
     assert not p.layout.stamp(stage).exists()  # the killed stage does not pass for finished
+    if stage == "depth":  # the rerun bakes the rest on the stereo structure fused before the kill
+        assert (p.layout.work("depth") / "stereo_structure.npz").exists()
     assert p.state(stage).status == "missing"
     p.run(until="check")
     got = _outputs(p)

@@ -248,12 +248,13 @@ def test_bad_inputs_end_the_build_with_one_line_and_publish_nothing(folder, tmp_
 
 
 def test_without_flight_data_the_vehicles_give_the_scale(tiny_build, folder, tmp_path):
-    """tiny's frames with its detections and no flight log build end to end; the scale from the vehicles' sizes
-    lands within 5 % of the altitude's (tiny's altitude scale errs by 0.04 % against its truth; measured: -2.3 %)."""
+    """tiny's frames with its detections and no flight log build through the cloud stage, which sets the scale (the
+    stages after it read the poses and the ground, never the flight data); the scale from the vehicles' sizes lands
+    within 5 % of the altitude's (tiny's altitude scale errs by 0.04 % against its truth; measured: -2.3 %)."""
     m = _manifest(tmp_path, "nf", f'kind = "frames"\nimages = "{folder}/img1"\ndetections = "{folder}/det.txt"',
                   "\n[stages.sfm]\nfirst_octave = -1\nthreads = 1\n")
     p = Pipeline(m, tmp_path)
-    p.run(until="tracks")
+    p.run(until="cloud")
     g = json.loads(p.layout.ground_plane.read_text())
     ref = json.loads(tiny_build.layout.ground_plane.read_text())
     assert g["scale_source"] == "vehicles" and g["geo_reference"] is None and math.isnan(g["scale_altitude"])
