@@ -9,8 +9,15 @@ track is hidden. Gaps are bridged with boxes interpolated along the ground
 path and projected back. Occlusion evidence per frame: a gap the object could
 have been seen in, or scene structure hiding at least a tenth of the object's
 pixels (its cuboid ray-cast against the depth map's structure, refitted to the
-detection box first), or a detection box cut short of the expected box with
-structure next to it; optionally an overlapping nearer box.
+detection box first); optionally an overlapping nearer box.
+
+A detection box cut short of the expected box, with structure within 8 px of it, was evidence too until the
+stereo structure made the depth maps solid. On those maps (the tracks stage rerun on the first sweep's builds
+and seq0/seq1 with the squeeze-free rectification's depth, a throwaway harness) the rows it alone flagged were 6
+occluded and 22 not (their truth 0.99-1.0 visible), and the tune half settled it: 5006 lost 11 false flags and
+no true one (occlusion F1 0.934 -> 0.957), 5002 and 5004 did not change (0.894, 0.981). Held-out: 5001 0.868 ->
+0.875, 5007 0.871 -> 0.873, 5003 and 5005 unchanged (0.930, 0.918); seq0 0.899 -> 0.903, seq1 0.906 -> 0.900
+(three of its flags were true). A shrunken box still lowers a row's ``visible_fraction``.
 """
 
 from __future__ import annotations
@@ -154,9 +161,6 @@ class Config:
     depth_fit_near_px: float = 24.0
     """When structure lies within this many pixels of a detected object, its position is refitted first: the
     detection box is the box of the visible part, so its edges away from the occluder pin the object."""
-    cut_ratio: float = 0.7
-    """Occluded when a detection box's area, relative to the expected box's, falls below this fraction of the
-    track's usual ratio (its 75th percentile): the box was cut short by an occluder."""
     min_gap_for_occlusion: int = 3
     """Gaps at least this long are occlusions; a shorter gap with no other evidence is a missed detection (the
     generated detector misses 3 % of visible boxes at random; 2 -> 3 removed 9 false flags on seq0)."""
@@ -166,14 +170,6 @@ class Config:
     gap_min_box_px: float = 15.0
     """... and the interpolated box is at least this many pixels on its short side (the detector's limit, 12 px,
     plus a margin for the interpolation's error)."""
-    use_cut: bool = True
-    """Use the cut-box evidence. It catches occluders the depth maps lack (canopies with few reconstructed
-    points): with it, gated by cut_needs_structure, seq1 occlusion F1 0.775 -> 0.822 and seq0 0.900 -> 0.902;
-    ungated it flagged boxes merely shrunk by the projection's error (seq0 0.853 at cut_ratio 0.85)."""
-    cut_needs_structure: bool = True
-    """The cut-box evidence counts only with structure in front within cut_near_px of the box."""
-    cut_near_px: float = 8.0
-    """Measured occlusion F1 seq0 / seq1: 24 px 0.893 / 0.819, 8 px 0.902 / 0.822, 0 px 0.903 / 0.814."""
     use_overlap: bool = False
     """Use overlapping nearer boxes as evidence (off: the truth's rule does not count vehicle-on-vehicle occlusion)."""
 
@@ -647,10 +643,6 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 i = det_at[f]
                 b = boxes[i]
                 src, did = "detected", int(i)
-                at_border = bool(border_cut(b, W, H, cfg.border_px).any())
-                if cfg.use_cut and not at_border and ratio[f] < cfg.cut_ratio * usual and (
-                        not cfg.cut_needs_structure or _structure_near(depth, f, b, exp[f][1], cfg)):
-                    ev.append("cut")
             else:
                 src, did = "interpolated", -1
                 b = _interp_box(f, fr, boxes[ids], exp_box, cams, path, yaw, dims, allf, W, H)
@@ -765,18 +757,6 @@ def _structure_depth(depth: DepthMaps, f: int) -> tuple[np.ndarray, int]:
     """The frame's grid of structure z-depth (inf where the first hit is ground or unknown), and its stride."""
     g = depth.grid(f)
     return np.where(g["structure"] & g["valid"], g["depth"], np.inf).astype(np.float32), g["stride"]
-
-
-def _structure_near(depth: DepthMaps, f: int, box: np.ndarray, z: float, cfg: Config) -> bool:
-    """Is there structure nearer than depth z (less the margin) within cut_near_px of the box?"""
-    try:
-        near, s = _structure_depth(depth, f)
-    except KeyError:
-        return False
-    pad = cfg.cut_near_px
-    c0, r0 = max(int((box[0] - pad) // s), 0), max(int((box[1] - pad) // s), 0)
-    c1, r1 = int((box[0] + box[2] + pad) // s) + 1, int((box[1] + box[3] + pad) // s) + 1
-    return bool(np.any(near[r0:r1, c0:c1] < z - cfg.depth_margin_m))
 
 
 def _cuboid_depth(cams: "Cameras", f: int, centres: np.ndarray, yaw: float, dims, uv: np.ndarray) -> np.ndarray:
