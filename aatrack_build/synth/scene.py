@@ -162,30 +162,39 @@ def ground_texture(lay: Layout2D, rng: np.random.Generator, extent: float, res: 
     white = np.zeros((n, n), bool)
     lw = 0.15
     ring_gap = np.zeros((n, n), bool)
+    road_f, walk_f, white_f, gap_f, R_f = road.reshape(-1), walk.reshape(-1), white.reshape(-1), ring_gap.reshape(-1), R.reshape(-1)
     for a in lay.arm_angles:
         u = unit(a)
-        along = X * np.float32(u[0]) + Y * np.float32(u[1])
-        across = Y * np.float32(u[0]) - X * np.float32(u[1])
+        across_all = Y * np.float32(u[0]) - X * np.float32(u[1])
+        # everything an arm paints lies within ARM_HALF + SIDEWALK of its axis: the same values, element by element,
+        # on those texels alone (a tenth of the texture; the masks over all of it took most of the texture's time)
+        k = np.flatnonzero(np.abs(across_all).reshape(-1) <= ARM_HALF + SIDEWALK + 1.5)
+        across = across_all.reshape(-1)[k]
+        rows, cols = np.divmod(k, n)
+        along = X[rows, cols] * np.float32(u[0]) + Y[rows, cols] * np.float32(u[1])
         aa = np.abs(across)
-        on = (along > 0) & (aa <= ARM_HALF) & (R > RING_INNER + 2)
-        road |= on
-        walk |= (along > RING_OUTER - 2) & (aa > ARM_HALF) & (aa <= ARM_HALF + SIDEWALK)
-        ring_gap |= (along > 0) & (aa < ARM_HALF + 1.5)
+        on = (along > 0) & (aa <= ARM_HALF) & (R_f[k] > RING_INNER + 2)
+        road_f[k] |= on
+        walk_f[k] |= (along > RING_OUTER - 2) & (aa > ARM_HALF) & (aa <= ARM_HALF + SIDEWALK)
+        gap_f[k] |= (along > 0) & (aa < ARM_HALF + 1.5)
         arm = on & (along > RING_OUTER)
-        white |= arm & (aa < lw / 1.5) & ((along / 4.0) % 1.0 < 0.5)  # dashed centre line
-        white |= arm & (np.abs(aa - (ARM_HALF - 0.3)) < lw)  # edge lines
-        white |= arm & (along > RING_OUTER + 8) & (along < RING_OUTER + 11) & ((across / 0.8) % 1.0 < 0.5)  # zebra
-        white |= arm & (along > RING_OUTER + 0.6) & (along < RING_OUTER + 1.4) & (across < -0.2) & ((across / 0.6) % 1.0 < 0.55)
+        w = arm & (aa < lw / 1.5) & ((along / 4.0) % 1.0 < 0.5)  # dashed centre line
+        w |= arm & (np.abs(aa - (ARM_HALF - 0.3)) < lw)  # edge lines
+        w |= arm & (along > RING_OUTER + 8) & (along < RING_OUTER + 11) & ((across / 0.8) % 1.0 < 0.5)  # zebra
+        w |= arm & (along > RING_OUTER + 0.6) & (along < RING_OUTER + 1.4) & (across < -0.2) & ((across / 0.6) % 1.0 < 0.55)
+        white_f[k] |= w
     pave_v = 150 + 35 * fine[walk] + 20 * n1[walk]
     tiles = ((np.floor(X[walk] / 0.6) + np.floor(Y[walk] / 0.6)) % 2 == 0)
     img[walk] = np.stack([pave_v - 8 * tiles, pave_v - 10 * tiles, pave_v - 14 * tiles], -1)
     asph = 70 + 22 * n2[road] + 38 * fine[road]
     img[road] = np.stack([asph, asph, asph + 4], -1)
-    ring = (R >= RING_INNER) & (R <= RING_OUTER)
-    ang = np.arctan2(Y, X)
-    white |= ring & (np.abs(R - (RING_INNER + 0.4)) < lw)
-    white |= ring & (np.abs(R - (RING_OUTER - 0.4)) < lw) & ~ring_gap
-    white |= ring & (np.abs(R - 13.0) < lw / 1.5) & ((ang * 13.0 / 3.0) % 1.0 < 0.5)
+    k = np.flatnonzero((R_f >= RING_INNER) & (R_f <= RING_OUTER))  # the ring's markings, on the ring's texels
+    rows, cols = np.divmod(k, n)
+    Rk, ang = R_f[k], np.arctan2(Y[rows, cols], X[rows, cols])
+    w = np.abs(Rk - (RING_INNER + 0.4)) < lw
+    w |= (np.abs(Rk - (RING_OUTER - 0.4)) < lw) & ~gap_f[k]
+    w |= (np.abs(Rk - 13.0) < lw / 1.5) & ((ang * 13.0 / 3.0) % 1.0 < 0.5)
+    white_f[k] |= w
     paint_bays(img, white, lay.parking, X, Y, n2, fine, extent, res)
     return finish(img, white, road, fine)
 
