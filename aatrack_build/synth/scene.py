@@ -162,7 +162,9 @@ def ground_texture(lay: Layout2D, rng: np.random.Generator, extent: float, res: 
     white = np.zeros((n, n), bool)
     lw = 0.15
     ring_gap = np.zeros((n, n), bool)
-    road_f, walk_f, white_f, gap_f, R_f = road.reshape(-1), walk.reshape(-1), white.reshape(-1), ring_gap.reshape(-1), R.reshape(-1)
+    # flat views of the (contiguous) masks, written through by index below
+    road_f, walk_f, white_f, gap_f = road.reshape(-1), walk.reshape(-1), white.reshape(-1), ring_gap.reshape(-1)
+    R_f = R.reshape(-1)
     for a in lay.arm_angles:
         u = unit(a)
         across_all = Y * np.float32(u[0]) - X * np.float32(u[1])
