@@ -156,14 +156,14 @@ def test_a_mapper_or_camera_change_reuses_features_and_matches(tiny_build, tmp_p
         return json.loads((_sfm_with(tiny_build, tmp_path, sfm).layout.sfm / "timing.json").read_text())
 
     assert build({"camera_model": "SIMPLE_RADIAL", "global_ba_ratio": 2.0})["reused_from_cache"] == ["extract", "match"]
-    # OpenCV's model (fx, fy, cx, cy, k1, k2, p1, p2): the poses' pinhole intrinsics are its first four parameters
-    lay = _sfm_with(tiny_build, tmp_path, {"camera_model": "OPENCV"}).layout
+    # OpenCV's model (fx, fy, cx, cy, k1, k2, p1, p2): the poses' pinhole intrinsics are its first four parameters.
+    # Matches are keyed by the pairs: on 40 frames an overlap of 7 pairs what 8 does (1, 2, ..., 32 apart), 4 does not
+    lay = _sfm_with(tiny_build, tmp_path, {"camera_model": "OPENCV", "overlap": 7}).layout
+    assert json.loads((lay.sfm / "timing.json").read_text())["reused_from_cache"] == ["extract", "match"]
     cam = json.loads((lay.sfm / "report.json").read_text())["camera"]
     poses = schema.read_parquet(lay.sfm / "poses_sfm.parquet", "poses").to_pydict()
     assert cam["model"] == "OPENCV" and len(cam["params"]) == 8
     assert [poses[k][0] for k in ("fx", "fy", "cx", "cy")] == pytest.approx(cam["params"][:4])
-    # matches are keyed by the pairs: on 40 frames an overlap of 7 pairs what 8 does (1, 2, ..., 32 apart), 4 does not
-    assert build({"overlap": 7})["reused_from_cache"] == ["extract", "match"]
     assert build({"overlap": 4})["reused_from_cache"] == ["extract"]
     got = build({"max_features": 1200})
     assert got["reused_from_cache"] == [] and got["timing_s"]["extract_s"] > 0
