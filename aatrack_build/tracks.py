@@ -101,6 +101,17 @@ class Config:
     """A vehicle's heading is the direction of its path's motion from this long before to as long after (5 frames
     at 5 fps; 1 frame, the plain central difference, swung buses round at the image border: seq1 occlusion F1
     0.756 -> 0.775)."""
+    heading_chord_m: float = 3.0
+    """... and each end of that window moves out until it lies at least this far from the frame's position, so
+    the heading of a vehicle that crawls or stops is the direction it came from, not its cast positions' noise (the
+    rule before held the heading below 0.05 m a frame: a bus stopping beside a canopy swung 10-180 degrees, its
+    cuboid into the trees, 20 false flags on sweep_5801). Chosen on the tune half by the headings' error against the
+    truth's (modulo 180 degrees, rows more than 10 degrees off, mean over 5000-5006 and 5800-5806 even seeds): before
+    0.080; 1 m 0.077, 2 m 0.068, 3 m 0.060, 4 and 6 m worse on four of them. Held-out half (5001-5007, 5801-5807 odd)
+    0.109 -> 0.075, lower on all eight; seq0 0.330 -> 0.309, seq1 0.261 -> 0.247. Occlusion F1 moves within the
+    rows at the 0.9 line except on 5801: tune half 5002 0.894 -> 0.889, the other seven the same; held-out 5801
+    0.726 -> 0.774, 5007 0.873 -> 0.890, 5807 0.859 -> 0.841, 5003 +0.005, 5803 +0.001, the rest the same; seq0
+    0.903 -> 0.896, seq1 0.900 -> 0.897 (tracks stage rerun on the sweeps' builds)."""
     border_px: float = 2.0
     """A box edge this close to the image border is cut by it (the box covers the visible part only)."""
     unclip_max_frames: int = 1000
@@ -600,11 +611,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         allf = np.arange(fr[0], fr[-1] + 1)
         sm = np.column_stack([_moving_median(fr, P[:, k], 2) for k in range(2)])
         path = np.column_stack([np.interp(allf, fr, sm[:, k]) for k in range(2)])
-        h, idx = max(1, round(cfg.heading_half_window_s * m.sample_rate_hz)), np.arange(len(path))
-        ahead, behind = path[np.minimum(idx + h, len(path) - 1)], path[np.maximum(idx - h, 0)]
-        vel = (ahead - behind) / max(2 * h, 1)  # heading from the motion over 2 h frames (robust at cut boxes)
-        yaw = np.arctan2(vel[:, 1], vel[:, 0])
-        yaw = _hold(yaw, np.linalg.norm(vel, axis=1) > 0.05)
+        yaw = headings(path, max(1, round(cfg.heading_half_window_s * m.sample_rate_hz)), cfg.heading_chord_m)
         dims = CLASS_DIMS.get(c, CLASS_DIMS[1])
         det_at = dict(zip(fr.tolist(), ids))
         gap_len = np.zeros(len(allf), int)
@@ -714,6 +721,22 @@ def _moving_median(t: np.ndarray, v: np.ndarray, half: int) -> np.ndarray:
         if len(w):
             out[i] = np.median(w)
     return out
+
+
+def headings(path: np.ndarray, h: int, chord_m: float) -> np.ndarray:
+    """Heading (rad) at every point of a ground path (one row a frame): the direction of the chord from a point at
+    least ``h`` frames before to one at least ``h`` after, each widened until it lies ``chord_m`` from the frame's
+    point (or to the path's end). Where the chord is shorter than ``chord_m`` the last such heading is carried."""
+    n = len(path)
+    ahead, behind = np.empty(n, int), np.empty(n, int)
+    for i in range(n):
+        far = np.linalg.norm(path - path[i], axis=1) >= chord_m
+        a = np.flatnonzero(far[min(i + h, n - 1):]) + min(i + h, n - 1)
+        b = np.flatnonzero(far[:max(i - h, 0) + 1])
+        ahead[i] = a[0] if len(a) else n - 1
+        behind[i] = b[-1] if len(b) else 0
+    vel = path[ahead] - path[behind]
+    return _hold(np.arctan2(vel[:, 1], vel[:, 0]), np.linalg.norm(vel, axis=1) >= chord_m)
 
 
 def _hold(yaw: np.ndarray, ok: np.ndarray) -> np.ndarray:

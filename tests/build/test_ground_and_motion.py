@@ -192,3 +192,19 @@ def test_linking_bridges_the_same_hidden_time_at_any_frame_rate():
                    "class_id": [1] * len(fr)}
             groups = tracks.link(n, cams, det, cfg, fps)
             assert (len(groups) == 1) == one_track, (fps, hidden_s, [len(g) for g in groups])
+
+
+def test_a_vehicle_that_stops_keeps_the_heading_it_arrived_with():
+    """A bus drives 30° south of east at 3.5 m/s for 4 s, slows over 2 s and waits 8 s, its cast positions jittered
+    by 0.15 m. Over a fixed 1 s window the end of its path points anywhere; the chord widened to 3 m does not."""
+    rng = np.random.default_rng(3)
+    fps, d = 5, np.array([np.cos(np.radians(-30)), np.sin(np.radians(-30))])
+    speed = np.r_[np.full(20, 0.7), np.linspace(0.7, 0.0, 10), np.zeros(40)]  # metres a frame
+    path = np.cumsum(speed)[:, None] * d + rng.normal(0, 0.15, (len(speed), 2))
+    yaw = np.degrees(tracks.headings(path, fps, tracks.Config().heading_chord_m))
+    assert np.abs(yaw + 30).max() < 8
+    # the window alone, the heading held below 0.05 m a frame (the rule before), swings the waiting bus round
+    i = np.arange(len(path))
+    v = (path[np.minimum(i + fps, len(path) - 1)] - path[np.maximum(i - fps, 0)]) / (2 * fps)
+    old = np.degrees(tracks._hold(np.arctan2(v[:, 1], v[:, 0]), np.linalg.norm(v, axis=1) > 0.05))
+    assert np.abs(old + 30).max() > 90
