@@ -31,9 +31,13 @@ class Config:
     min_plane_inlier_ratio: float = 0.05
     """As the cloud stage's bar (``cloud.Config.min_inlier_ratio``): a wooded scene's ground has few points."""
     max_plane_rms_frac: float = 0.02
-    """The ground plane's inliers lie within this fraction of the median camera height of it (RMS): 0.5 m at
-    25 m. How well the ground is measured follows the triangulation geometry (a hover's short baselines give
-    noisier points than an orbit), so the bar is relative to the range, not a fixed distance."""
+    """The ground plane's inliers lie within this fraction of the median range to the ground along the cameras'
+    optical axes (RMS): 0.5 m at 25 m. How well the ground is measured follows the triangulation geometry (a
+    hover's short baselines give noisier points than an orbit), so the bar is relative to the range, not a fixed
+    distance. (It was the camera height, which is the range only looking straight down: a hover at 50 m pitched
+    53 degrees down, sweep_5805, sees the ground at 61 m, and its inliers' 1.13 m RMS failed a 0.98 m limit while its
+    depth maps' ground AbsRel read 1.4 %. On the sixth and first sweeps' builds and seq0/seq1 no other outcome
+    changes: the range is 1.0-1.5 times the height.)"""
     min_depth_coverage: float = 0.95
     """Fraction of a depth map's cells that must be valid."""
     min_tracks: int = 1
@@ -56,6 +60,19 @@ class Config:
 FIGURES = {"registered fraction", "mean reprojection error px", "plane inlier ratio", "plane inlier rms m",
            "depth coverage (worst frame)", "moving tracks"}
 """Checks of a figure against a limit, not of an artifact's integrity."""
+
+
+def ground_range(po: dict) -> float:
+    """Median distance (m) from the registered cameras to the ground plane along their optical axes (ground
+    frame, z up); an axis less than 3 degrees below the horizon counts as looking down from its height."""
+    from aatrack_core.geometry import qvec_to_rotmat
+
+    reg = np.asarray(po["registered"], bool)
+    if not reg.any():
+        return float("nan")
+    h = np.array(po["centre"], float)[reg, 2]
+    down = np.array([-qvec_to_rotmat(q)[2, 2] for q in np.asarray(po["qvec"], float)[reg]])
+    return float(np.median(np.where(down > np.sin(np.radians(3.0)), h / np.maximum(down, 1e-6), h)))
 
 
 def outputs(layout: Layout) -> list[Path]:
@@ -111,10 +128,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if plane is not None:
         c.add("plane inlier ratio", plane["inlier_ratio"] >= cfg.min_plane_inlier_ratio, plane["inlier_ratio"],
               cfg.min_plane_inlier_ratio)
-        h = float(np.nanmedian(np.array(po["centre"], float)[:, 2])) if po is not None else float("nan")
-        lim = cfg.max_plane_rms_frac * h
+        r = ground_range(po) if po is not None else float("nan")
+        lim = cfg.max_plane_rms_frac * r
         c.add("plane inlier rms m", plane["inlier_rms_m"] <= lim, plane["inlier_rms_m"], round(lim, 3),
-              f"{100 * cfg.max_plane_rms_frac:g} % of the median camera height {h:.1f} m")
+              f"{100 * cfg.max_plane_rms_frac:g} % of the median range to the ground along the view, {r:.1f} m")
     if di is not None and po is not None:
         c.add("depth for every registered frame", di["has_depth"] == po["registered"], int(sum(di["has_depth"])),
               int(sum(po["registered"])))
