@@ -118,3 +118,20 @@ def test_identity_metrics_are_trackeval_s_on_a_split_track():
     assert m["hota"] == pytest.approx(0.5 ** 0.5)
     whole = dict(tr, track_id=[0] * 10)
     assert identity_metrics(whole, det, [7] * 10, {7: 0}) == pytest.approx({"idf1": 1.0, "hota": 1.0})
+
+
+def test_the_plane_check_is_relative_to_the_range_along_the_view():
+    """The ground seen 53 degrees below the horizon from 50 m lies 50 / sin 53 = 62.6 m along the optical axis; a
+    camera at the horizon counts as looking down from its height."""
+    from aatrack_build.check import ground_range
+    from aatrack_core.geometry import rotmat_to_qvec
+
+    def q(pitch_deg):  # world -> camera, looking north and pitch_deg below the horizon (ground frame, z up)
+        t = np.radians(pitch_deg)
+        z = np.array([0.0, np.cos(t), -np.sin(t)])
+        x = np.array([1.0, 0.0, 0.0])
+        return rotmat_to_qvec(np.array([x, np.cross(z, x), z]))
+
+    po = {"registered": [True, True, True], "centre": [[0, 0, 50.0]] * 3, "qvec": [q(53), q(53), q(90)]}
+    assert ground_range(po) == pytest.approx(50 / np.sin(np.radians(53)))
+    assert ground_range({**po, "qvec": [q(0)] * 3}) == pytest.approx(50.0)
