@@ -111,8 +111,10 @@ def make_traffic(lay: Layout2D, rng: np.random.Generator, t0: float, t1: float, 
         veh.s_yield = s_yield
         vs.append(veh)
         oid += 1
-    # parked cars in the bays and at the kerb: look-alikes of the moving ones
-    bays = list(lay.parking)
+    # parked cars in the bays and at the kerb: look-alikes of the moving ones; none in a bay a moving vehicle's
+    # route crosses (a lot's driveway cutting a row's first bay): vehicles do not drive through one another
+    lanes = np.vstack([v.route for v in vs]) if vs else np.zeros((0, 2))
+    bays = [b for b in lay.parking if clear_of(b, TYPES["Car"][0], lanes, max(d[1] for d, _ in TYPES.values()) / 2)]
     rng.shuffle(bays)
     for x, y, yaw in bays[:n_parked]:
         col = COLOURS[rng.integers(len(COLOURS))] * rng.uniform(0.9, 1.05)
@@ -120,6 +122,19 @@ def make_traffic(lay: Layout2D, rng: np.random.Generator, t0: float, t1: float, 
         vs.append(Vehicle(oid, "Car", TYPES["Car"][0], np.clip(col, 0, 1), False, pose=(x, y, yaw)))
         oid += 1
     return vs
+
+
+def clear_of(pose: tuple[float, float, float], dims, lanes: np.ndarray, half_width: float) -> bool:
+    """Is a vehicle of ``dims`` standing at ``pose`` (x, y, yaw) clear of every point of ``lanes`` (the centre lines
+    of routes, densely sampled) by ``half_width``, the half width of the widest vehicle driving them?"""
+    if not len(lanes):
+        return True
+    x, y, yaw = pose
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = lanes - (x, y)
+    along, across = d @ (c, s), d @ (-s, c)
+    inside = (np.abs(along) < dims[0] / 2 + half_width) & (np.abs(across) < dims[1] / 2 + half_width)
+    return not inside.any()
 
 
 def simulate(vs: list[Vehicle], times: np.ndarray, dt: float = 0.1,

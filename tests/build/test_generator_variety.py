@@ -11,6 +11,7 @@ import pytest
 from aatrack_build.synth import Config, World, draw, effective
 from aatrack_build.synth.camera import FLIGHTS
 from aatrack_build.synth.families import FAMILIES, _Free
+from aatrack_build.synth.traffic import TYPES, clear_of
 
 SMALL = Config(seed=3, frames=30, width=160, height=90, scene_extent_m=70.0, texture_res_m=0.1,
                traffic_rate_per_s=1.0)
@@ -41,6 +42,23 @@ def test_a_family_puts_traffic_on_its_roads_and_trees_beside_them(family):
     col, row = int((lane[0] + 70) / 0.1), int((70 - lane[1]) / 0.1)
     r, g, bl = tex[row, col].astype(int)
     assert abs(r - g) < 25 and abs(g - bl) < 25  # grey, not grass green
+
+
+def test_no_parked_car_stands_where_a_moving_vehicle_drives():
+    # every bay that can take a car gets one; the lot's driveways cut the first bays of its rows
+    w = World(replace(SMALL, scene="parking", parked=500))
+    moving = [v for v in w.vehicles if v.moving]
+    parked = [v for v in w.vehicles if not v.moving]
+    lanes = np.vstack([v.route for v in moving])
+    widest = max(v.dims[1] for v in moving) / 2
+    crossed = [b for b in w.lay.parking if not clear_of(b, TYPES["Car"][0], lanes, widest)]
+    assert 0 < len(crossed) < len(w.lay.parking) and len(parked) == len(w.lay.parking) - len(crossed)
+    for v in parked:
+        assert clear_of(v.pose, v.dims, lanes, widest)
+    # the rule itself: a car across a lane is not clear of it, one a metre beyond the lane's widest vehicle is
+    lane = np.column_stack([np.arange(-10, 10, 0.25), np.zeros(80)])
+    assert not clear_of((0.0, 1.0, np.pi / 2), (4.4, 1.8), lane, 1.25)
+    assert clear_of((0.0, 2.2 + 1.25 + 1.0, np.pi / 2), (4.4, 1.8), lane, 1.25)
 
 
 @pytest.mark.parametrize("flight", [f for f in FLIGHTS if f != "orbit"])
