@@ -141,16 +141,36 @@ class Config:
     tune half (5000-5006) moving recall 5004 0.889 -> 0.944, IDF1 0.952 -> 0.973, the rest the same; held-out half
     5007 recall 0.944 -> 1.0, but 5001 IDF1 0.908 -> 0.691 and moving precision 1.0 -> 0.933; seq0 precision 0.985 ->
     0.957; a fifth sweep (5600-5603) 5602 recall 0.818 -> 1.0, IDF1 0.840 -> 0.943. It stays on: what it drops is not
-    only parked cars' drift, and a waiting car needs a mechanism that tells it from a parked one. Nor does 2 s in
-    all above this speed, as an alternative to the quarter: 5602's two waiting cars creep (1.4 and 0.6 s above
-    1 m/s, at most 2.6 and 1.5 m/s), and on the first sweep it changes 5001 alone, recall 0.846 -> 0.923 but IDF1
-    0.908 -> 0.826 and occlusion F1 0.875 -> 0.838 (tracks stage rerun on the same builds, code not kept). Nor does
+    only parked cars' drift, and a waiting car needs a mechanism that tells it from a parked one
+    (``traffic_spot_m``). Nor does 2 s in all above this speed, as an alternative to the quarter: 5602's two waiting
+    cars creep (1.4 and 0.6 s above 1 m/s, at most 2.6 and 1.5 m/s), and on the first sweep it changes 5001 alone,
+    recall 0.846 -> 0.923 but IDF1 0.908 -> 0.826 and occlusion F1 0.875 -> 0.838 (tracks stage rerun on the same
+    builds, code not kept). Nor does
     switching it off while tracklets at rest (net speed under ``stitch_heading_min_speed_ms``) are never stitched,
     which keeps parked cars out of moving tracks (5001's three mixed chains): moving precision held everywhere and
     recall rose (5602 0.818 -> 1.0, 5004 0.889 -> 0.944, 5007 0.944 -> 1.0, 5001 0.846 -> 0.923), but a car's stops
     were no longer joined to its motion: IDF1 5004 0.952 -> 0.945, 5007 0.954 -> 0.944, seq0 0.966 -> 0.949, seq1
     0.977 -> 0.962, occlusion F1 5004 0.825 -> 0.787, 5001 0.875 -> 0.833, and seq0's moving precision 0.985 -> 0.958
     (with the interval speed test of ``stitch_speed_slack_ms``, against the figures before it; code not kept)."""
+    traffic_spot_m: float = 1.8
+    """A track too still for the moving rule is still a moving object when it stands in traffic: a vehicle that
+    moved on its own drove through its place (its median position) at another time, its path within this of it.
+    A car's width: closer than that the two footprints overlap, so the place is a lane, not a bay, and the still
+    one waits in it (the truth counts a car queueing at a junction as moving; a parked car's drift cannot tell it).
+    Set from the width, not from data. Measured on the tracks stage of the first and sixth sweeps' builds and
+    seq0/seq1, rerun: the still tracks of moving objects it accepts lie 0.00-0.42 m from a passer's path; with the
+    passing time outside the still track's frames, parked cars lie 1.95 m or more from one, but for a generator
+    fault since mended (on sweep_5001 a lot's driveway ran through a parked car: 0.36 m). Tune half (even seeds):
+    moving recall 5004 0.889 -> 0.944, 5006 0.889 -> 0.926; IDF1 5004 0.952 -> 0.973, 5006 0.971 -> 0.973, 5806
+    0.929 -> 0.919 (a piece of a car whose other pieces have their own tracks); occlusion F1 5806 0.897 -> 0.902,
+    5006 0.957 -> 0.959; the other five the same. Held-out half: 5803 recall 0.833 -> 0.944, IDF1 0.929 -> 0.966,
+    occlusion F1 0.872 -> 0.894; 5801 recall 0.944 -> 1.0, IDF1 0.975 -> 0.992; 5001 recall 0.846 -> 0.923, IDF1
+    0.908 -> 0.878 (the parked car in the driveway); the other five the same. seq0 recall 0.970 -> 1.0, IDF1 0.978
+    -> 0.981; seq1 occlusion F1 0.897 -> 0.893 (three false flags on the piece it adds) ..."""
+    traffic_through_m: float = 4.5
+    """... and the passer's path runs on at least this far (a car's length) before and after the place: it drove
+    through and did not stop there (a track that ends at the place may be the still vehicle itself, before it
+    stopped)."""
     moving_smooth_s: float = 1.0
     """... a running median over this long: a box's edges jitter by a few percent of its size, so a position
     cast from one box errs by about a tenth of a metre at 15 px/m ..."""
@@ -585,33 +605,41 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
              f"{report['rows']} rows from {src}")
         return layout.tracks
     groups, n_before = tracklets(cfg, layout, m, frames, det, cams, depth)
+    n_stitched = len(groups)
     xy = det["_xy"]
     xy_whole = unclipped_positions(groups, det, cams, cfg, W, H)
     boxes = np.column_stack([det["x"], det["y"], det["w"], det["h"]]).astype(float)
     cls = np.array(det["class_id"])
     rows = {k: [] for k in ("track_id", "frame", "x", "y", "w", "h", "source", "det_id", "occluded", "evidence",
                             "visible_fraction", "ground_xy", "class_id")}
-    stationary, kept = [], 0
+    groups = [ids for ids in groups if len(ids) >= cfg.min_detections]
+    frs = [np.array([det["frame"][i] for i in ids]) for ids in groups]
+    # smooth ground path (robust against boxes cut by occluders)
+    smooth = [np.column_stack([_moving_median(fr, xy[ids][:, k], 2) for k in range(2)]) for fr, ids in zip(frs, groups)]
+    motion = [ground_motion(fr, xy_whole[ids], m.sample_rate_hz, cfg) for fr, ids in zip(frs, groups)]
+    moved = [extent >= cfg.moving_min_extent_m and np.percentile(sp, 75) >= cfg.moving_min_speed_ms
+             for extent, sp in motion]
+    passers = [(frs[k], smooth[k]) for k in range(len(groups)) if moved[k]]
+    stationary, kept, waiting = [], 0, 0
     per_frame_rows: dict[int, list[int]] = {}
-    for ids in progress(groups, "linking tracks"):
-        if len(ids) < cfg.min_detections:
-            continue
-        fr = np.array([det["frame"][i] for i in ids])
-        P = xy[ids]
-        extent, sp = ground_motion(fr, xy_whole[ids], m.sample_rate_hz, cfg)
-        speed = float(np.median(sp))
+    for ids, fr, sm, (extent, sp), own in progress(list(zip(groups, frs, smooth, motion, moved)), "linking tracks"):
         c = int(np.bincount(cls[ids]).argmax())
-        if extent < cfg.moving_min_extent_m or np.percentile(sp, 75) < cfg.moving_min_speed_ms:
-            stationary.append({"detections": len(ids), "extent_m": extent, "median_speed_ms": speed,
-                               "first_frame": int(fr[0]), "last_frame": int(fr[-1])})
-            continue
+        lane = None
+        if not own:
+            lane = in_traffic(np.median(sm, axis=0), int(fr[0]), int(fr[-1]), passers, cfg)
+            if lane is None:
+                stationary.append({"detections": len(ids), "extent_m": extent, "median_speed_ms": float(np.median(sp)),
+                                   "first_frame": int(fr[0]), "last_frame": int(fr[-1])})
+                continue
+            waiting += 1
         tid = kept
         kept += 1
-        # smooth ground path (robust against boxes cut by occluders), then interpolate over gaps
+        # the smoothed path interpolated over gaps
         allf = np.arange(fr[0], fr[-1] + 1)
-        sm = np.column_stack([_moving_median(fr, P[:, k], 2) for k in range(2)])
         path = np.column_stack([np.interp(allf, fr, sm[:, k]) for k in range(2)])
         yaw = headings(path, max(1, round(cfg.heading_half_window_s * m.sample_rate_hz)), cfg.heading_chord_m)
+        if lane is not None:  # it waits in the lane, facing along it: its own few metres give no heading
+            yaw = np.full(len(path), lane)
         dims = CLASS_DIMS.get(c, CLASS_DIMS[1])
         det_at = dict(zip(fr.tolist(), ids))
         gap_len = np.zeros(len(allf), int)
@@ -684,11 +712,13 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     rows["h"] = np.minimum(np.array(rows["h"]), H - rows["y"])
     schema.write_parquet(rows, "tracks", layout.tracks)
     occ_tracks = len({t for t, o in zip(rows["track_id"], rows["occluded"]) if o})
-    report = {"tracklets": n_before, "after_stitching": len(groups), "moving_tracks": kept, "occluded_tracks": occ_tracks, "stationary_tracks": stationary,
+    report = {"tracklets": n_before, "after_stitching": n_stitched, "moving_tracks": kept, "in_traffic_tracks": waiting,
+              "occluded_tracks": occ_tracks, "stationary_tracks": stationary,
               "rows": len(rows["frame"]), "occluded_rows": int(sum(rows["occluded"])),
               "interpolated_rows": int(sum(s == "interpolated" for s in rows["source"]))}
     atomic_write_text(layout.tracks_report, json.dumps(report, indent=2))
-    info(f"  {kept} moving tracks ({occ_tracks} occluded at some point), {len(stationary)} stationary dropped; "
+    info(f"  {kept} moving tracks ({occ_tracks} occluded at some point; {waiting} still while seen, in a lane others drove), "
+         f"{len(stationary)} stationary dropped; "
          f"{report['rows']} rows, {report['interpolated_rows']} interpolated, {report['occluded_rows']} occluded")
     return layout.tracks
 
@@ -710,6 +740,31 @@ def ground_motion(fr: np.ndarray, P: np.ndarray, fps: float, cfg: Config) -> tup
     a, b = np.flatnonzero(ok), j[ok]
     sp = np.linalg.norm(S[b] - S[a], axis=1) / (fr[b] - fr[a]) * fps
     return extent, sp
+
+
+def in_traffic(spot: np.ndarray, f0: int, f1: int, passers: list[tuple[np.ndarray, np.ndarray]],
+               cfg: Config) -> float | None:
+    """Is a vehicle that stood still while seen (frames ``f0``-``f1``, median ground position ``spot``) standing in
+    a lane? It is when one of the ``passers`` (frames and smoothed ground path of each track that moved on its own)
+    drove through its place at another time: two vehicles cannot stand in one place at once, so a place another
+    vehicle drove through is road, not a parking bay. Within ``traffic_spot_m``, with the passer's path running on
+    ``traffic_through_m`` either side. Returns the lane's direction there (rad), the way the waiting vehicle faces,
+    or None."""
+    for fr, path in passers:
+        if len(path) < 2:
+            continue
+        a, ab = path[:-1], np.diff(path, axis=0)
+        seg = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+        t = np.clip(np.einsum("ij,ij->i", spot - a, ab) / seg, 0.0, 1.0)
+        d = np.linalg.norm(a + t[:, None] * ab - spot, axis=1)
+        k = int(np.argmin(d))
+        run = np.r_[0.0, np.cumsum(np.sqrt(seg))]
+        along = run[k] + t[k] * np.sqrt(seg[k])
+        when = fr[k] + t[k] * (fr[k + 1] - fr[k])
+        if (d[k] <= cfg.traffic_spot_m and min(along, run[-1] - along) >= cfg.traffic_through_m
+                and not f0 <= when <= f1):
+            return float(np.arctan2(ab[k, 1], ab[k, 0]))
+    return None
 
 
 def _moving_median(t: np.ndarray, v: np.ndarray, half: int) -> np.ndarray:

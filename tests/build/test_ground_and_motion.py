@@ -208,3 +208,18 @@ def test_a_vehicle_that_stops_keeps_the_heading_it_arrived_with():
     v = (path[np.minimum(i + fps, len(path) - 1)] - path[np.maximum(i - fps, 0)]) / (2 * fps)
     old = np.degrees(tracks._hold(np.arctan2(v[:, 1], v[:, 0]), np.linalg.norm(v, axis=1) > 0.05))
     assert np.abs(old + 30).max() > 90
+
+
+def test_a_car_waiting_where_another_drove_through_is_in_traffic_and_faces_along_the_lane():
+    cfg = tracks.Config()
+    fr = np.arange(40)
+    lane = np.column_stack([np.linspace(-20, 20, 40), np.full(40, 0.3)])  # a car drove along y = 0.3, frames 0-39
+    spot = np.array([2.0, 0.0])
+    yaw = tracks.in_traffic(spot, 60, 90, [(fr, lane)], cfg)  # one stands there later
+    assert yaw is not None and abs(np.sin(yaw)) < 1e-9
+    # while the passer drove through it: two vehicles in one place, one track is wrong
+    assert tracks.in_traffic(spot, 10, 30, [(fr, lane)], cfg) is None
+    # a bay beside the lane: the footprints do not overlap
+    assert tracks.in_traffic(np.array([2.0, 2.5]), 60, 90, [(fr, lane)], cfg) is None
+    # a path that ends at the spot may be the waiting car itself, before it stopped
+    assert tracks.in_traffic(spot, 60, 90, [(fr[:23], lane[:23])], cfg) is None
