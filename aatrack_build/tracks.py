@@ -530,6 +530,8 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             dc = float(np.linalg.norm(A["c"] - B["c"]))
             if not _forward(B["p0"] - A["p1"], A["d1"], A["v1"], cfg) or not _forward(B["p0"] - A["p1"], B["d0"], B["v0"], cfg):
                 continue
+            if not _stays(A, B, cfg):
+                continue
             if -cfg.stitch_speed_drop_ms <= dv_signed <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour and (
                     plausible is None or plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"]))):
                 cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + dt / (cfg.stitch_max_s * fps), a, b))
@@ -553,6 +555,19 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             chain += groups[x]
         out.append(chain)
     return out
+
+
+def _stays(A: dict, B: dict, cfg: Config) -> bool:
+    """May tracklet ``A``'s end and ``B``'s start be one vehicle? Not when both stand still there (slower than
+    ``stitch_heading_min_speed_ms``) in places farther apart than a parked car's cast drifts
+    (``moving_min_extent_m``): that vehicle would have driven off and stopped again while hidden, and two standing
+    vehicles, a parked car and a car waiting, are what such a pair is. Measured on the tracks stage of the first
+    and sixth sweeps' builds and seq0/seq1, rerun: tune half 5802 IDF1 0.872 -> 0.974 and moving recall 0.917 ->
+    1.0 (a car waiting at a junction was joined to a car parked 15 m off, and the pair read as parked), 5804 IDF1
+    0.743 -> 0.778 and moving precision 0.90 -> 1.0; held-out 5807 IDF1 0.787 -> 0.806, precision 0.895 -> 0.944;
+    the other fifteen the same."""
+    return (max(A["v1"], B["v0"]) >= cfg.stitch_heading_min_speed_ms
+            or np.linalg.norm(B["p0"] - A["p1"]) <= cfg.moving_min_extent_m)
 
 
 def _forward(chord: np.ndarray, heading: np.ndarray, speed: float, cfg: Config) -> bool:

@@ -168,6 +168,19 @@ def test_stitching_tests_the_gap_speed_against_both_ends_not_their_mean():
     assert not _stitch_two(cfg, fps, seen, [(3.4, x1), (3.6, x1 + 0.4)])
 
 
+def test_stitching_does_not_join_two_vehicles_standing_in_different_places():
+    cfg = tracks.Config()
+    fps = 5.0
+    standing = [(k / fps, 0.02 * (k % 3)) for k in range(25)]  # 5 s at rest, jittering by centimetres
+    later = lambda x: [(8.0 + k / fps, x + 0.02 * (k % 3)) for k in range(25)]  # noqa: E731 - seen again at rest
+    # 3 s later, 0.5 m on: the same car, still waiting (a tree hid it)
+    assert _stitch_two(cfg, fps, standing, later(0.5))
+    # 3 s later, 6 m on (2 m/s across the gap, inside the speed slack): a parked car and a waiting one
+    assert not _stitch_two(cfg, fps, standing, later(6.0))
+    # the same gap where the second one drives off: a car that crept on while hidden
+    assert _stitch_two(cfg, fps, standing, [(8.0 + k / fps, 6.0 + 1.5 * k / fps) for k in range(25)])
+
+
 def test_the_stitching_gap_is_a_time_not_a_frame_count():
     cfg = tracks.Config()
     for fps in (5.0, 10.0, 25.0):
