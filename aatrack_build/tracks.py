@@ -42,8 +42,14 @@ from aatrack_core.vehicles import CLASS_DIMS
 
 @dataclass(frozen=True)
 class Config:
-    centre_height_m: float = 0.75
-    """Box centres are cast onto a plane this high above the ground (a vehicle's middle)."""
+    centre_height_frac: float = 0.5
+    """A box's centre is cast onto the surface this fraction of its class's height above the ground (a vehicle's
+    middle: a car's 0.73 m, a bus's 1.55 m; at 0.75 m for every class a truck's cast missed its footprint's centre
+    by 0.41 m against 0.18, median on sweep_5801's true cameras). Occlusion F1, the tracks stage of the first and
+    sixth sweeps' builds and seq0/seq1 rerun, 0.75 m -> half the height: tune half 5002 0.889 -> 0.913, 5800 0.888
+    -> 0.894, 5802 0.819 -> 0.826, 5006 0.959 -> 0.956, the other three within 0.001; held-out 5801 0.774 -> 0.797,
+    5805 0.841 -> 0.866, 5003 0.935 -> 0.946, 5807 0.841 -> 0.850, 5803 0.894 -> 0.896, 5001 0.889 -> 0.882, 5007
+    0.890 -> 0.878; seq0 0.896 -> 0.896, seq1 0.892 -> 0.897; IDF1 5805 0.964 -> 0.970, 5807 0.806 -> 0.805."""
     gate_m: float = 2.5
     """Largest distance between a track's predicted position and a detection in the next frame."""
     gate_growth_ms: float = 3.0
@@ -304,14 +310,15 @@ def import_rows(path: Path, raw: list[dict], frames: dict, cams: "Cameras", cfg:
                              field="frame")
         seen[(t, f)] = n
         occluded = occ in ("1", "true", "yes")
+        c = num("class_id", int) if r.get("class_id") not in (None, "") else 1
         xy = [np.nan, np.nan]
         if cams.ok[f]:
-            xy = list(cams.to_ground(f, np.array([[x + w / 2, y + h / 2]]), cfg.centre_height_m)[0])
+            xy = list(cams.to_ground(f, np.array([[x + w / 2, y + h / 2]]), centre_height(c, cfg))[0])
         x0, y0 = max(x, 0.0), max(y, 0.0)
         for k, v in (("track_id", t), ("frame", f), ("x", x0), ("y", y0), ("w", min(w, W - x0)), ("h", min(h, H - y0)),
                      ("source", "manual"), ("det_id", -1), ("occluded", occluded),
                      ("evidence", "manual" if occluded else ""), ("visible_fraction", np.nan), ("ground_xy", xy),
-                     ("class_id", num("class_id", int) if r.get("class_id") not in (None, "") else 1)):
+                     ("class_id", c)):
             rows[k].append(v)
     if not rows["frame"]:
         raise InputError(path, "no annotation rows")
@@ -359,9 +366,11 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, fps: float,
     for f, ids in by_frame.items():
         if not cams.ok[f]:
             continue
-        uv = np.column_stack([np.array(det["x"])[ids] + np.array(det["w"])[ids] / 2,
-                              np.array(det["y"])[ids] + np.array(det["h"])[ids] / 2])
-        xy[ids] = cams.to_ground(f, uv, cfg.centre_height_m)
+        for c in set(np.array(det["class_id"])[ids].tolist()):
+            of_c = [i for i in ids if det["class_id"][i] == c]
+            uv = np.column_stack([np.array(det["x"])[of_c] + np.array(det["w"])[of_c] / 2,
+                                  np.array(det["y"])[of_c] + np.array(det["h"])[of_c] / 2])
+            xy[of_c] = cams.to_ground(f, uv, centre_height(c, cfg))
     det["_xy"] = xy
     tracks: list[dict] = []
     for f in range(frames_n):
@@ -398,6 +407,11 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, fps: float,
             if t["alive"] and f - t["last"] > max_gap:
                 t["alive"] = False
     return [t["ids"] for t in tracks]
+
+
+def centre_height(class_id: int, cfg: Config) -> float:
+    """Height above the ground (m) a box of this class has its centre at (``centre_height_frac``)."""
+    return cfg.centre_height_frac * CLASS_DIMS.get(int(class_id), CLASS_DIMS[1])[2]
 
 
 def border_cut(boxes: np.ndarray, W: int, H: int, margin: float) -> np.ndarray:
@@ -444,7 +458,8 @@ def unclipped_positions(groups: list[list[int]], det: dict, cams: Cameras, cfg: 
                 y0 = y1 - max(h, B[j, 3])
             elif b and not t:
                 y1 = y0 + max(h, B[j, 3])
-            xy[i] = cams.to_ground(int(fr[i]), np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]), cfg.centre_height_m)[0]
+            xy[i] = cams.to_ground(int(fr[i]), np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]),
+                                   centre_height(det["class_id"][i], cfg))[0]
     return xy
 
 

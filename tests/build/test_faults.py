@@ -140,7 +140,7 @@ def test_a_change_reruns_exactly_the_stages_downstream(tiny_build, tmp_path):
     m = tiny_build.manifest
     stages = {k: dict(v) for k, v in m.stages.items()}
     for stage, change, rerun in (("depth", {"grid_width": 240}, ["depth", "tracks", "check"]),
-                                 ("tracks", {"centre_height_m": 0.7}, ["tracks", "check"])):
+                                 ("tracks", {"centre_height_frac": 0.45}, ["tracks", "check"])):
         stages.setdefault(stage, {}).update(change)  # changes accumulate, as in an edited manifest
         p = Pipeline(dataclasses.replace(m, stages={k: dict(v) for k, v in stages.items()}), tmp_path)
         st = {s.stage: s for s in p.status()}

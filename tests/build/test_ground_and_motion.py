@@ -107,10 +107,12 @@ def test_a_parked_car_leaving_the_frame_does_not_drift_with_its_cut_boxes():
         for k, v in zip(("frame", "x", "y", "w", "h"), (f, x0, y0, x1 - x0, y1 - y0)):
             det[k].append(v)
     fr = np.array(det["frame"])
+    det["class_id"] = [1] * len(fr)
     cut = np.array(det["x"]) <= cfg.border_px
     assert cut.sum() >= 2 and (~cut).sum() >= 10  # the car is seen whole, then cut by the border
     uv = np.column_stack([np.array(det["x"]) + np.array(det["w"]) / 2, np.array(det["y"]) + np.array(det["h"]) / 2])
-    det["_xy"] = np.vstack([cams.to_ground(int(f), uv[k:k + 1], cfg.centre_height_m) for k, f in enumerate(fr)])
+    det["_xy"] = np.vstack([cams.to_ground(int(f), uv[k:k + 1], tracks.centre_height(1, cfg))
+                            for k, f in enumerate(fr)])
     plain = np.linalg.norm(det["_xy"] - det["_xy"][0], axis=1).max()
     whole = tracks.unclipped_positions([list(range(len(fr)))], det, cams, cfg, W, H)
     assert plain > 1.0  # the cut boxes' centres walk inwards with the visible part
@@ -236,3 +238,20 @@ def test_a_car_waiting_where_another_drove_through_is_in_traffic_and_faces_along
     assert tracks.in_traffic(np.array([2.0, 2.5]), 60, 90, [(fr, lane)], cfg) is None
     # a path that ends at the spot may be the waiting car itself, before it stopped
     assert tracks.in_traffic(spot, 60, 90, [(fr[:23], lane[:23])], cfg) is None
+
+
+def test_a_box_centre_is_cast_at_its_class_s_middle_height():
+    """A bus and a car 25 m off a nadir camera's axis (their boxes seen 27 degrees off the vertical): the box centre,
+    cast at half each class's height, lands near the footprint's centre; cast at a quarter, it lands short."""
+    cams = _nadir_cams(1, 0.0)
+    err = {}
+    for frac in (tracks.Config().centre_height_frac, 0.25):
+        cfg = tracks.Config(centre_height_frac=frac)
+        for cls, dims in ((1, (4.4, 1.8, 1.45)), (6, (11.0, 2.5, 3.1))):
+            b, _ = cams.box_of(0, np.array([25.0, 0.0]), 0.0, dims)
+            det = {"frame": [0], "x": [b[0]], "y": [b[1]], "w": [b[2]], "h": [b[3]], "class_id": [cls]}
+            tracks.link(1, cams, det, cfg, 5.0)
+            err[frac, cls] = float(np.linalg.norm(det["_xy"][0] - (25.0, 0.0)))
+    # the bus's box is not its centre's projection (its far end looks smaller): 0.2 m is left
+    assert err[0.5, 1] < 0.1 and err[0.5, 6] < 0.25
+    assert err[0.25, 6] > 0.5
