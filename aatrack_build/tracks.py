@@ -516,7 +516,12 @@ def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls
 
 def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarray, cfg: Config, fps: float,
            plausible=None) -> list[list[int]]:
-    """Join tracklets whose end and start are plausibly one object hidden in between (greedy by cost).
+    """Join tracklets whose end and start are plausibly one object hidden in between (greedy by cost), or seen in
+    consecutive frames: linking splits a vehicle whose box's colour changes as it comes out of a canopy's shade or in
+    across the image border, and the two parts' speeds, headings and mean colours still agree. Joining those too
+    (the tracks stage rerun on the first, sixth and seventh sweeps' builds and seq0/seq1): IDF1 tune half 5906 0.847
+    -> 0.929, 5900 0.970 -> 0.975, 5000 and 5006 +0.001; held-out 5901 0.889 -> 0.927, 5805 0.970 -> 0.983; seq0
+    0.9808 -> 0.9811; no figure of the 26 sequences lower.
 
     ``plausible(a_end_xy, b_start_xy, f_end, f_start, cls)`` may veto a join (a gap the object could not have
     been hidden in)."""
@@ -536,7 +541,7 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
     for a, A in enumerate(info_):
         for b, B in enumerate(info_):
             dt = B["f0"] - A["f1"]
-            if a == b or dt <= 1 or dt > cfg.stitch_max_s * fps or A["cls"] != B["cls"]:
+            if a == b or dt < 1 or dt > cfg.stitch_max_s * fps or A["cls"] != B["cls"]:
                 continue
             need = np.linalg.norm(B["p0"] - A["p1"]) / dt * fps
             lo, hi = sorted((A["v1"], B["v0"]))

@@ -183,6 +183,12 @@ def test_stitching_does_not_join_two_vehicles_standing_in_different_places():
     assert _stitch_two(cfg, fps, standing, [(8.0 + k / fps, 6.0 + 1.5 * k / fps) for k in range(25)])
 
 
+def test_stitching_joins_the_two_parts_of_a_car_that_linking_split_in_consecutive_frames():
+    fps = 5.0
+    car = [(k / fps, 6.0 * k / fps) for k in range(20)]  # 6 m/s; linking lost it between frames 9 and 10
+    assert _stitch_two(tracks.Config(), fps, car[:10], car[10:])
+
+
 def test_the_stitching_gap_is_a_time_not_a_frame_count():
     cfg = tracks.Config()
     for fps in (5.0, 10.0, 25.0):
