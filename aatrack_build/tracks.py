@@ -148,12 +148,10 @@ class Config:
     5007 recall 0.944 -> 1.0, but 5001 IDF1 0.908 -> 0.691 and moving precision 1.0 -> 0.933; seq0 precision 0.985 ->
     0.957; a fifth sweep (5600-5603) 5602 recall 0.818 -> 1.0, IDF1 0.840 -> 0.943. It stays on: what it drops is not
     only parked cars' drift, and a waiting car needs a mechanism that tells it from a parked one
-    (``traffic_spot_m``). Nor does 2 s in all above this speed, as an alternative to the quarter: 5602's two waiting
-    cars creep (1.4 and 0.6 s above 1 m/s, at most 2.6 and 1.5 m/s), and on the first sweep it changes 5001 alone,
-    recall 0.846 -> 0.923 but IDF1 0.908 -> 0.826 and occlusion F1 0.875 -> 0.838 (tracks stage rerun on the same
-    builds, code not kept). Nor does
-    switching it off while tracklets at rest (net speed under ``stitch_heading_min_speed_ms``) are never stitched,
-    which keeps parked cars out of moving tracks (5001's three mixed chains): moving precision held everywhere and
+    (``traffic_spot_m``), or 2 s in all above this speed (``moving_min_time_s``: 5602's two waiting cars creep, 1.4
+    and 0.6 s above 1 m/s, at most 2.6 and 1.5 m/s). Nor does switching it off while tracklets at rest (net speed
+    under ``stitch_heading_min_speed_ms``) are never stitched, which keeps parked cars out of moving tracks (5001's
+    three mixed chains): moving precision held everywhere and
     recall rose (5602 0.818 -> 1.0, 5004 0.889 -> 0.944, 5007 0.944 -> 1.0, 5001 0.846 -> 0.923), but a car's stops
     were no longer joined to its motion: IDF1 5004 0.952 -> 0.945, 5007 0.954 -> 0.944, seq0 0.966 -> 0.949, seq1
     0.977 -> 0.962, occlusion F1 5004 0.825 -> 0.787, 5001 0.875 -> 0.833, and seq0's moving precision 0.985 -> 0.958
@@ -177,6 +175,16 @@ class Config:
     """... and the passer's path runs on at least this far (a car's length) before and after the place: it drove
     through and did not stop there (a track that ends at the place may be the still vehicle itself, before it
     stopped)."""
+    moving_min_time_s: float = 2.0
+    """... or for this long in all: a car that waits for most of the time it is seen and then drives off (a quarter
+    of a 16 s track is 4 s; sweep_5902's car waited 13 s, then drove 11 m). Chosen on the tune half (even seeds of
+    the first, sixth and seventh sweeps, the tracks stage rerun on their builds, the parking variants rebuilt
+    without cars in the driveways): 1 s 5902 IDF1 0.883 -> 0.907 and moving recall 0.733 -> 0.867, but 5804
+    occlusion F1 0.855 -> 0.775; 2 s 5902 IDF1 0.883 -> 0.969, recall 0.733 -> 0.800, occlusion F1 0.738 -> 0.743,
+    nothing lower; 3 s changes none of them. Held-out half at 2 s: 5803 IDF1 0.966 -> 0.994, recall 0.944 -> 1.0,
+    occlusion F1 0.8956 -> 0.8950, the other eleven and seq0/seq1 the same (at 1 s 5901 occlusion F1 0.906 ->
+    0.827). Tried before the in-traffic and standing-stitch rules and the driveways' mending, on the first sweep, it
+    had cost 5001 IDF1 0.908 -> 0.826 (parked cars joined to moving ones)."""
     moving_smooth_s: float = 1.0
     """... a running median over this long: a box's edges jitter by a few percent of its size, so a position
     cast from one box errs by about a tenth of a metre at 15 px/m ..."""
@@ -652,8 +660,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     # smooth ground path (robust against boxes cut by occluders)
     smooth = [np.column_stack([_moving_median(fr, xy[ids][:, k], 2) for k in range(2)]) for fr, ids in zip(frs, groups)]
     motion = [ground_motion(fr, xy_whole[ids], m.sample_rate_hz, cfg) for fr, ids in zip(frs, groups)]
-    moved = [extent >= cfg.moving_min_extent_m and np.percentile(sp, 75) >= cfg.moving_min_speed_ms
-             for extent, sp in motion]
+    moved = [moves(fr, extent, sp, m.sample_rate_hz, cfg) for fr, (extent, sp) in zip(frs, motion)]
     passers = [(frs[k], smooth[k]) for k in range(len(groups)) if moved[k]]
     stationary, kept, waiting = [], 0, 0
     per_frame_rows: dict[int, list[int]] = {}
@@ -752,10 +759,21 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
               "rows": len(rows["frame"]), "occluded_rows": int(sum(rows["occluded"])),
               "interpolated_rows": int(sum(s == "interpolated" for s in rows["source"]))}
     atomic_write_text(layout.tracks_report, json.dumps(report, indent=2))
-    info(f"  {kept} moving tracks ({occ_tracks} occluded at some point; {waiting} still while seen, in a lane others drove), "
+    info(f"  {kept} moving tracks ({occ_tracks} occluded at some point; {waiting} still while seen, in a lane others "
+         f"drove), "
          f"{len(stationary)} stationary dropped; "
          f"{report['rows']} rows, {report['interpolated_rows']} interpolated, {report['occluded_rows']} occluded")
     return layout.tracks
+
+
+def moves(fr: np.ndarray, extent: float, sp: np.ndarray, fps: float, cfg: Config) -> bool:
+    """Does a track move on its own (``ground_motion``'s extent and speeds)? Its path spans ``moving_min_extent_m``,
+    and it is faster than ``moving_min_speed_ms`` in a quarter of its track or for ``moving_min_time_s`` in all."""
+    if extent < cfg.moving_min_extent_m:
+        return False
+    fast = sp >= cfg.moving_min_speed_ms
+    return bool(np.percentile(sp, 75) >= cfg.moving_min_speed_ms
+                or fast.mean() * (fr[-1] - fr[0]) / fps >= cfg.moving_min_time_s)
 
 
 def ground_motion(fr: np.ndarray, P: np.ndarray, fps: float, cfg: Config) -> tuple[float, np.ndarray]:

@@ -261,3 +261,19 @@ def test_a_box_centre_is_cast_at_its_class_s_middle_height():
     # the bus's box is not its centre's projection (its far end looks smaller): 0.2 m is left
     assert err[0.5, 1] < 0.1 and err[0.5, 6] < 0.25
     assert err[0.25, 6] > 0.5
+
+
+def test_a_car_that_waits_then_drives_off_moves_and_a_parked_one_does_not():
+    cfg = tracks.Config()
+    fps = 5.0
+    fr = np.arange(80)  # 16 s in view
+    waits = np.column_stack([np.where(fr < 65, 0.0, (fr - 65) * 1.5), np.zeros(80)])  # 13 s still, then 7.5 m/s
+    extent, sp = tracks.ground_motion(fr, waits, fps, cfg)
+    assert np.percentile(sp, 75) < cfg.moving_min_speed_ms  # fast for under a quarter of its track
+    assert tracks.moves(fr, extent, sp, fps, cfg)
+    rng = np.random.default_rng(5)
+    parked = rng.normal(0.0, 0.1, (80, 2))  # the cast positions' jitter
+    assert not tracks.moves(fr, *tracks.ground_motion(fr, parked, fps, cfg), fps, cfg)
+    # the same car seen for half a second of its drive is too little motion to tell
+    brief = np.column_stack([np.where(fr < 77, 0.0, (fr - 77) * 1.5), np.zeros(80)])
+    assert not tracks.moves(fr, *tracks.ground_motion(fr, brief, fps, cfg), fps, cfg)
