@@ -39,11 +39,15 @@ RULES = {  # rule -> the parameters that switch it off
     "border-cut boxes completed for the moving rule": {"unclip_max_frames": 0},
     "moving extent 2 m (3 m before the completed boxes)": {"moving_min_extent_m": 3.0},
     "stitching only forwards": {"stitch_max_turn_deg": 180.0},
+    "a still car in a lane another drove through is in traffic": {"traffic_spot_m": -1.0},
+    "moving when fast for 2 s in all": {"moving_min_time_s": float("inf")},
 }
 ALTERNATIVES = {  # settings tried in place of a default and not kept
     "occluded from 8 % hidden (default 10 %, the truth's line)": {"depth_min_fraction": 0.08},
     "occluded from 6 % hidden": {"depth_min_fraction": 0.06},
     "stitched across gaps up to 15 s (default 6 s)": {"stitch_max_s": 15.0},
+    "moving when fast for 1 s in all (default 2 s)": {"moving_min_time_s": 1.0},
+    "moving when fast for 3 s in all": {"moving_min_time_s": 3.0},
 }
 
 
