@@ -102,7 +102,15 @@ class Config:
     """Frame-to-frame linking also needs the box's mean colour (CIELAB) within this of the track's running mean.
     Measured on seq0: consecutive boxes of one object differ by 1.2 (median) and 14 (99th percentile), boxes of
     two objects in the same or next frame by 40 (median); with this gate seq0 IDF1 0.938 -> 0.952 and moving
-    recall 0.940 -> 0.955 (a track no longer jumps to a differently coloured car passing within the gate)."""
+    recall 0.940 -> 0.955 (a track no longer jumps to a differently coloured car passing within the gate). A box
+    within this of the track's last box passes too: a vehicle coming out of a canopy's shade or in across the image
+    border changes colour step by step (5806's car: 45 -> 75 in eight frames), faster than the running mean follows.
+    That, on the tracks stage of the first, sixth and seventh sweeps' builds (the parking variants rebuilt): IDF1
+    tune half 5806 0.919 -> 0.947, 5906 0.929 -> 0.948, six more +0.001-0.003; held-out 5005 0.885 -> 0.906 (moving
+    precision 0.857 -> 1.0), 5001 +0.007, five more +0.001-0.004, but 5803 0.994 -> 0.968 and 5801 0.993 -> 0.986;
+    occlusion F1 tune 5806 0.902 -> 0.919, 5004 0.981 -> 0.963; held-out 5801 0.836 -> 0.807, 5803 0.895 -> 0.900,
+    5001 +0.005; seq1 IDF1 0.975 -> 0.984, occlusion F1 0.897 -> 0.894. Misses of the bars: tune half the same, held-out
+    IDF1 6 -> 5, moving precision 2 -> 1, occlusion F1 6 -> 5; the medians up on both halves."""
     heading_half_window_s: float = 1.0
     """A vehicle's heading is the direction of its path's motion from this long before to as long after (5 frames
     at 5 fps; 1 frame, the plain central difference, swung buses round at the image border: seq1 occlusion F1
@@ -391,7 +399,9 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, fps: float,
             ok = D <= gate[:, None]
             if colour is not None:
                 dc = np.linalg.norm(np.array([t["col"] for t in live])[:, None, :] - colour[ids][None, :, :], axis=2)
-                ok &= dc <= cfg.link_max_colour
+                last = np.array([colour[t["ids"][-1]] for t in live])
+                dl = np.linalg.norm(last[:, None, :] - colour[ids][None, :, :], axis=2)
+                ok &= (dc <= cfg.link_max_colour) | (dl <= cfg.link_max_colour)
             cost = np.where(ok, D, 1e6)
             r, c = linear_sum_assignment(cost)
             used = set()

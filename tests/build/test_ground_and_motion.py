@@ -277,3 +277,19 @@ def test_a_car_that_waits_then_drives_off_moves_and_a_parked_one_does_not():
     # the same car seen for half a second of its drive is too little motion to tell
     brief = np.column_stack([np.where(fr < 77, 0.0, (fr - 77) * 1.5), np.zeros(80)])
     assert not tracks.moves(fr, *tracks.ground_motion(fr, brief, fps, cfg), fps, cfg)
+
+
+def test_linking_follows_a_box_whose_colour_changes_step_by_step_not_one_that_jumps():
+    """A car drives out of a canopy's shade: its boxes' mean colour rises 10 a frame, from 30 to 100; the running
+    mean falls 23 behind, more than the gate, the last box does not. A car whose colour jumps by 40 is another car."""
+    cfg = tracks.Config()
+    fps, n = 5.0, 14
+    cams = _nadir_cams(n, 0.0)
+    fr = list(range(n))
+    x = np.array([-10.0 + 1.0 * f for f in fr])  # 5 m/s, 10 px a metre
+    det = {"frame": fr, "x": list(500 * x / 49.25 + 480 - 22), "y": [261.0] * n, "w": [44.0] * n, "h": [18.0] * n,
+           "class_id": [1] * n}
+    ramp = np.column_stack([np.minimum(30.0 + 10.0 * np.arange(n), 100.0), np.zeros(n), np.zeros(n)])
+    assert len(tracks.link(n, cams, dict(det), cfg, fps, ramp)) == 1
+    jump = np.column_stack([np.where(np.arange(n) < 7, 45.0, 85.0), np.zeros(n), np.zeros(n)])
+    assert len(tracks.link(n, cams, dict(det), cfg, fps, jump)) == 2
