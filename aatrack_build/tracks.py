@@ -379,14 +379,16 @@ def link(frames_n: int, cams: Cameras, det: dict, cfg: Config, fps: float,
     for i, f in enumerate(det["frame"]):
         by_frame.setdefault(f, []).append(i)
     xy = np.full((len(det["frame"]), 2), np.nan)
+    centres = np.column_stack([np.asarray(det["x"], float) + np.asarray(det["w"], float) / 2,
+                               np.asarray(det["y"], float) + np.asarray(det["h"], float) / 2])
+    cls = np.asarray(det["class_id"], int)
     for f, ids in by_frame.items():
         if not cams.ok[f]:
             continue
-        for c in set(np.array(det["class_id"])[ids].tolist()):
-            of_c = [i for i in ids if det["class_id"][i] == c]
-            uv = np.column_stack([np.array(det["x"])[of_c] + np.array(det["w"])[of_c] / 2,
-                                  np.array(det["y"])[of_c] + np.array(det["h"])[of_c] / 2])
-            xy[of_c] = cams.to_ground(f, uv, centre_height(c, cfg))
+        ids = np.asarray(ids)
+        for c in np.unique(cls[ids]):
+            of_c = ids[cls[ids] == c]
+            xy[of_c] = cams.to_ground(f, centres[of_c], centre_height(c, cfg))
     det["_xy"] = xy
     tracks: list[dict] = []
     for f in range(frames_n):

@@ -115,12 +115,13 @@ def make_traffic(lay: Layout2D, rng: np.random.Generator, t0: float, t1: float, 
     # route crosses (a lot's driveway cutting a row's first bay): vehicles do not drive through one another. Such a
     # bay is drawn for and left empty, so the draws after it (the flight) are the same as with it filled
     lanes = np.vstack([v.route for v in vs]) if vs else np.zeros((0, 2))
+    widest = max(d[1] for d, _ in TYPES.values()) / 2
     bays = list(lay.parking)
     rng.shuffle(bays)
     for x, y, yaw in bays[:n_parked]:
         col = COLOURS[rng.integers(len(COLOURS))] * rng.uniform(0.9, 1.05)
         yaw = yaw + (np.pi if rng.random() < 0.5 else 0.0) + rng.normal(0, 0.03)
-        if clear_of((x, y, yaw), TYPES["Car"][0], lanes, max(d[1] for d, _ in TYPES.values()) / 2):
+        if clear_of((x, y, yaw), TYPES["Car"][0], lanes, widest):
             vs.append(Vehicle(oid, "Car", TYPES["Car"][0], np.clip(col, 0, 1), False, pose=(x, y, yaw)))
             oid += 1
     return vs
