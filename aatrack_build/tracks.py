@@ -80,6 +80,18 @@ class Config:
     of the twelve variants, seq0 or seq1 moves by more than 0.003."""
     stitch_speed_drop_ms: float = 4.0
     """... or below the slower of them by at most this (a chord around the ring is shorter than the path) ..."""
+    stitch_position_error_m: float = 1.0
+    """... the distance across the gap given this much slack for the error of the two cast positions it joins
+    (the speed limits above then hold up to this over the gap's time). A tracklet ends and begins where its box is
+    cut, by a tree or the image border, and the centre of a box of the visible part lies up to half a vehicle from
+    the true one: sweep_5904's car jumped 2.0 m between two consecutive frames as a canopy's edge cut its box anew
+    (9.9 m/s needed against 3.3 and 5.2 at the ends), and its two halves stayed apart. The slack shrinks with the
+    gap, so a long gap's speed test is as before. Chosen on the tune half (the tracks stage of the sixth and
+    seventh sweeps' builds rerun, 0 -> 1 m): IDF1 5904 0.932 -> 1.000, 5806 0.947 -> 0.949, the other six the
+    same; 2.5 m (linking's gate) gains the same there. Held-out: 1 m changes nothing; 2.5 m 5907 0.969 -> 0.971,
+    5803 occlusion F1 0.906 -> 0.908. seq1 IDF1 0.984 -> 0.995 at both, seq0 the same. No figure lower but 5904's
+    occlusion F1 (0.957 -> 0.953). It is 1 m, not 2.5: at 2.5 m a gap of 1.6 s that needs 11 m/s between ends
+    seen at 7 m/s would be joined."""
     stitch_max_turn_deg: float = 90.0
     """... the chord across the gap within this angle of each tracklet's heading (a car on a 10 m roundabout
     turns 170 degrees in 6 s at 5 m/s: its chord lies 85 degrees off either heading). Set from that, not from
@@ -567,6 +579,8 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             lo, hi = sorted((A["v1"], B["v0"]))
             dv_signed = need - float(np.clip(need, lo, hi))  # how far outside the ends' speeds
             dv = abs(dv_signed)
+            slack = cfg.stitch_position_error_m / dt * fps  # the ends' position error, as a speed over the gap
+            dv_signed = float(np.clip(0.0, dv_signed - slack, dv_signed + slack))  # the cost keeps the raw excess
             dc = float(np.linalg.norm(A["c"] - B["c"]))
             if not _forward(B["p0"] - A["p1"], A["d1"], A["v1"], cfg) or not _forward(B["p0"] - A["p1"], B["d0"], B["v0"], cfg):
                 continue

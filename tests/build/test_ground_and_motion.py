@@ -189,6 +189,18 @@ def test_stitching_joins_the_two_parts_of_a_car_that_linking_split_in_consecutiv
     assert _stitch_two(tracks.Config(), fps, car[:10], car[10:])
 
 
+def test_stitching_allows_the_cast_positions_of_the_joined_boxes_their_error():
+    fps = 5.0
+    car = [(k / fps, 6.0 * k / fps) for k in range(20)]  # 6 m/s; linking lost it between frames 9 and 10
+    # a canopy's edge cuts the box anew from frame 10: its centre casts 1.5 m further on (13.5 m/s across the step)
+    cut = car[:10] + [(t, x + 1.5) for t, x in car[10:]]
+    assert _stitch_two(tracks.Config(), fps, cut[:10], cut[10:])
+    assert not _stitch_two(tracks.Config(stitch_position_error_m=0.0), fps, cut[:10], cut[10:])
+    # the same 1.5 m over a gap of 3 s is no longer a jump of the boxes: it asks for 0.5 m/s, and is joined either way
+    later = car[:10] + [(t + 3.0, x + 18.0 + 1.5) for t, x in car[10:]]
+    assert _stitch_two(tracks.Config(stitch_position_error_m=0.0), fps, later[:10], later[10:])
+
+
 def test_the_stitching_gap_is_a_time_not_a_frame_count():
     cfg = tracks.Config()
     for fps in (5.0, 10.0, 25.0):
