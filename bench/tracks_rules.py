@@ -41,6 +41,7 @@ RULES = {  # rule -> the parameters that switch it off
     "stitching only forwards": {"stitch_max_turn_deg": 180.0},
     "a still car in a lane another drove through is in traffic": {"traffic_spot_m": -1.0},
     "moving when fast for 2 s in all": {"moving_min_time_s": float("inf")},
+    "stitching allows the joined boxes' positions 1 m of error": {"stitch_position_error_m": 0.0},
 }
 ALTERNATIVES = {  # settings tried in place of a default and not kept
     "occluded from 8 % hidden (default 10 %, the truth's line)": {"depth_min_fraction": 0.08},
@@ -48,6 +49,7 @@ ALTERNATIVES = {  # settings tried in place of a default and not kept
     "stitched across gaps up to 15 s (default 6 s)": {"stitch_max_s": 15.0},
     "moving when fast for 1 s in all (default 2 s)": {"moving_min_time_s": 1.0},
     "moving when fast for 3 s in all": {"moving_min_time_s": 3.0},
+    "stitching allows the joined boxes' positions 2.5 m of error (default 1 m)": {"stitch_position_error_m": 2.5},
 }
 
 
