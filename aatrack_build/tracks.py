@@ -90,8 +90,8 @@ class Config:
     seventh sweeps' builds rerun, 0 -> 1 m): IDF1 5904 0.932 -> 1.000, 5806 0.947 -> 0.949, the other six the
     same; 2.5 m (linking's gate) gains the same there. Held-out: 1 m changes nothing; 2.5 m 5907 0.969 -> 0.971,
     5803 occlusion F1 0.906 -> 0.908. seq1 IDF1 0.984 -> 0.995 at both, seq0 the same; on the first sweep nothing
-    moves at 1 m. No figure lower but 5904's occlusion F1 (0.957 -> 0.953). It is 1 m, not 2.5: at 2.5 m a gap of 1.6 s that needs 11 m/s between ends
-    seen at 7 m/s would be joined."""
+    moves at 1 m. No figure lower but 5904's occlusion F1 (0.957 -> 0.953). It is 1 m, not 2.5: at 2.5 m a gap
+    of 1.6 s that needs 11 m/s between ends seen at 7 m/s would be joined."""
     stitch_max_turn_deg: float = 90.0
     """... the chord across the gap within this angle of each tracklet's heading (a car on a 10 m roundabout
     turns 170 degrees in 6 s at 5 m/s: its chord lies 85 degrees off either heading). Set from that, not from

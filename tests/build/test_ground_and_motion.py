@@ -196,9 +196,9 @@ def test_stitching_allows_the_cast_positions_of_the_joined_boxes_their_error():
     cut = car[:10] + [(t, x + 1.5) for t, x in car[10:]]
     assert _stitch_two(tracks.Config(), fps, cut[:10], cut[10:])
     assert not _stitch_two(tracks.Config(stitch_position_error_m=0.0), fps, cut[:10], cut[10:])
-    # the same 1.5 m over a gap of 3 s is no longer a jump of the boxes: it asks for 0.5 m/s, and is joined either way
-    later = car[:10] + [(t + 3.0, x + 18.0 + 1.5) for t, x in car[10:]]
-    assert _stitch_two(tracks.Config(stitch_position_error_m=0.0), fps, later[:10], later[10:])
+    # the slack shrinks with the gap: across 3.2 s, 3.5 m/s above both ends is still too fast (1 m is 0.31 m/s there)
+    fast = car[:10] + [(t + 3.0, x + 9.5 * 3.2 - 1.2) for t, x in car[10:]]  # 30.4 m in the 3.2 s from 1.8 s
+    assert not _stitch_two(tracks.Config(), fps, fast[:10], fast[10:])
 
 
 def test_the_stitching_gap_is_a_time_not_a_frame_count():
