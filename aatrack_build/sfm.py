@@ -161,7 +161,14 @@ class Config:
     -2.5 -> +2.0 %, 5000 +0.7 -> +2.6 %), and scale misses of the 2 % bar went 1 -> 4 of 16; a final bundle
     adjustment with every other frame's inliers added or the GPS as pose priors did not bring it back. 200 is the
     count the sweep's variants are built and checked with (every frame of 200), so the keyframes of a longer
-    sequence are mapped as those are; a sequence shorter than twice that maps every frame, as before."""
+    sequence are mapped as those are; a sequence shorter than twice that maps every frame, as before. 100 was
+    measured and not kept: the sweep's 24 variants of the first, sixth and seventh sweeps mapped from 100 keyframes
+    (step 2; manifests extending theirs with ``keyframe_step = 2``, ``aatrack build ... --force sfm --until tracks``
+    and ``aatrack check`` on copies of the builds; 5002's keyframes did not hold and it mapped every frame) matched
+    and mapped in 15 instead of 41 s (median, not side by side), camera error median 0.094 -> 0.081 % of the path,
+    but the bars missed went up on both halves: tune half 5004 IDF1 0.975 -> 0.935 (5800 occlusion F1 0.894 ->
+    0.912 the other way), held-out 5003 scale -1.75 -> -2.25 % and 5807 normal 0.75 -> 1.51 degrees (its camera
+    error 0.195 -> 0.434 %); worst focal length 3.6 -> 3.0 % off the truth, worst scale 3.7 -> 2.6 %."""
     final_ba_iterations: int = 0
     """With keyframes: add the frames registered by absolute pose to the model, their inliers within 4 px as
     observations (at most ``final_ba_max_observations`` a frame), and adjust every pose, point and the focal length
