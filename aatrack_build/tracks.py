@@ -222,7 +222,13 @@ class Config:
     worst, 0.1 -> 0.15 -> 0.2): tune half 0.923 / 0.889 -> 0.889 / 0.857 -> 0.894 / 0.824, held-out 0.888 / 0.844
     -> 0.878 / 0.789 -> 0.828 / 0.722."""
     depth_smooth_frames: int = 3
-    """The hidden fraction is a running median over this many frames before the threshold."""
+    """The hidden fraction is a running median over this many frames before the threshold: the refit's position
+    jitters from frame to frame, the structure's edge does not. Occlusion F1 with the tracks stage rerun on the
+    first, sixth and seventh sweeps' builds, 3 -> 1 (no median) and 3 -> 5: tune half (even seeds) 5002 0.913 ->
+    0.875 and 0.864, 5802 0.838 -> 0.824 and 0.819, 5800 0.894 -> 0.904 and 0.885, 5804, 5806, 5902, 5906 lower at both,
+    the rest within 0.006; held-out half at 1: 5903 0.923 -> 0.955, 5805 0.891 -> 0.907, 5801 0.774 -> 0.757, the
+    others within 0.01; at 5: 5807 0.847 -> 0.772, 5805 0.891 -> 0.847, 5907 0.879 -> 0.859; seq0 0.896 -> 0.896
+    and 0.887 (docs/measurements.md, "Mapping from 100 keyframes ...")."""
     depth_fit_near_px: float = 24.0
     """When structure lies within this many pixels of a detected object, its position is refitted first: the
     detection box is the box of the visible part, so its edges away from the occluder pin the object."""
