@@ -50,6 +50,11 @@ ALTERNATIVES = {  # settings tried in place of a default and not kept
     "moving when fast for 1 s in all (default 2 s)": {"moving_min_time_s": 1.0},
     "moving when fast for 3 s in all": {"moving_min_time_s": 3.0},
     "stitching allows the joined boxes' positions 2.5 m of error (default 1 m)": {"stitch_position_error_m": 2.5},
+    "no running median of the hidden fraction (default 3 frames)": {"depth_smooth_frames": 1},
+    "the hidden fraction's running median over 5 frames": {"depth_smooth_frames": 5},
+    "tracks of 3 detections kept (default 5)": {"min_detections": 3},
+    "tracks of 4 detections kept": {"min_detections": 4},
+    "tracks of 8 detections or more kept": {"min_detections": 8},
 }
 
 
