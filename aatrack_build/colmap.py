@@ -174,6 +174,8 @@ class MapOptions:
     """-1: the solver's default."""
     image_names: tuple[str, ...] = ()
     """Map only these images (all when empty)."""
+    init_pair: tuple[str, ...] = ()
+    """Start the model from these two images (by name) instead of the pair COLMAP picks itself."""
     defaults: bool = False
 
 
@@ -201,6 +203,10 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
         o.extract_colors = True
         if opt.image_names:
             o.image_names = list(opt.image_names)
+        if opt.init_pair:
+            with pycolmap.Database.open(str(db)) as d:
+                ids = {im.name: im.image_id for im in d.read_all_images()}
+            o.init_image_id1, o.init_image_id2 = (ids[n] for n in opt.init_pair)
     else:
         o.num_threads = opt.threads
     out.mkdir(parents=True, exist_ok=True)
@@ -213,6 +219,34 @@ def largest(models: dict[int, pycolmap.Reconstruction]) -> tuple[pycolmap.Recons
         return None, []
     ranked = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
     return ranked[0], [r.num_reg_images() for r in ranked[1:]]
+
+
+def wide_pairs(db: Path, names: list[str], k: int) -> list[tuple[str, str]]:
+    """Up to ``k`` initial pairs for the mapper among ``names``: the verified pairs farthest apart in that list whose
+    geometry is an essential or fundamental matrix (a homography's two poses are the ambiguity these avoid) with
+    the inliers the mapper asks of an initial pair, the most inliers first, no two starting within half that
+    distance of each other."""
+    min_inliers = pycolmap.IncrementalMapperOptions().init_min_num_inliers
+    where = {n: i for i, n in enumerate(names)}
+    ok = {int(pycolmap.TwoViewGeometryConfiguration.CALIBRATED), int(pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED)}
+    found = []
+    with pycolmap.Database.open(str(db)) as d:
+        name = {im.image_id: im.name for im in d.read_all_images()}
+        pair_ids, geometries = d.read_two_view_geometries()
+    for pid, g in zip(pair_ids, geometries):
+        a, b = (name[i] for i in pycolmap.pair_id_to_image_pair(pid))
+        n = int(g.inlier_matches.shape[0])
+        if a in where and b in where and int(g.config) in ok and n >= min_inliers:
+            a, b = sorted((a, b), key=where.get)
+            found.append((where[b] - where[a], n, a, b))
+    if not found:
+        return []
+    gap = max(f[0] for f in found)
+    out: list[tuple[str, str]] = []
+    for _, _, a, b in sorted((f for f in found if f[0] == gap), key=lambda f: -f[1]):
+        if len(out) < k and all(abs(where[a] - where[c]) >= gap / 2 for c, _ in out):
+            out.append((a, b))
+    return out
 
 
 def write_model(rec: pycolmap.Reconstruction, folder: Path) -> None:

@@ -115,6 +115,19 @@ class Config:
     init_min_tri_angle_deg: float = 4.0
     """Triangulation angle the initial pair needs (COLMAP default 16: a drone's small baselines fail that twice and
     COLMAP searches all pairs again each time; 4 saves about 30 s per sequence)."""
+    max_horizon_tilt_deg: float = 2.0
+    """A model whose cameras' x axes lie further than this (RMS) from one plane is bent (``horizon_tilt``): a gimbal
+    holds the horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``), and the generated
+    sequences' models lie 0.15-0.36 degrees from level. The stage then maps again from other initial pairs
+    (``reinit_pairs``) and keeps the straightest model. A nearly planar scene seen from two nearby frames gives a
+    homography with two poses, and the mapper's own initial pair (two frames 16 keyframes apart) can be the wrong one:
+    on UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130 degrees in
+    all) where the video's horizon hardly moves, 14.5 degrees from level. Neither the focal length (fixed at 60, 70,
+    80 or 90 degrees wide), far points (triangulation angles down to 0.01 degree) nor the principal point straightened
+    it; initial pairs 128 keyframes apart did (0.36-0.47 degrees)."""
+    reinit_pairs: int = 3
+    """How many other initial pairs a bent model is mapped from (``colmap.wide_pairs``: the verified pairs farthest
+    apart with an essential or fundamental matrix, spread over the sequence), stopping at the first that is level."""
     global_ba_ratio: float = 3.0
     """Run global bundle adjustment when the model grew by this factor (COLMAP default 1.1). Sequential video
     keeps local bundle adjustment well conditioned; on seq1's first 250 frames 3.0 instead of 1.5 mapped in
@@ -229,7 +242,8 @@ CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV
 """COLMAP models a shared camera may use: pinhole, one or two radial terms, or OpenCV's two radial and two
 tangential terms. The stages after SfM use the pinhole part (fx, fy, cx, cy) and leave the distortion out. On
 UAV123 truck4 (no stated lens) none straightened the model: horizon tilt 15.3 degrees with SIMPLE_RADIAL, 14.5 with
-RADIAL (k1 -0.080, k2 0.012), and OPENCV fell into fx 1020 / fy 330 px with 0.11 tangential distortion."""
+RADIAL (k1 -0.080, k2 0.012), and OPENCV fell into fx 1020 / fy 330 px with 0.11 tangential distortion. Its bend came
+from the mapper's initial pair (``Config.max_horizon_tilt_deg``)."""
 
 
 def camera_params(cfg: Config, width: int, height: int, hfov_deg: float | None = None) -> list[float]:
@@ -281,24 +295,44 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         prior = camera_params(cfg, W, H, hfov)[0]
         bound = cfg.max_focal_change_default if hfov_source == "default" else cfg.max_focal_change
 
-        def map_with_prior(subset: list[str]):
+        def map_with_prior(subset: list[str], init_pair: tuple[str, ...] = ()):
             """Map ``subset``; a refined focal length beyond the bound is rejected and the subset mapped again with
             the prior fixed."""
-            models = _map(cfg, db, image_dir, work / "maps", subset, len(names), cfg.refine_focal)
+            models = _map(cfg, db, image_dir, work / "maps", subset, len(names), cfg.refine_focal, init_pair)
             rec0, _ = colmap.largest(models)
             if cfg.refine_focal and rec0 is not None:
                 change = float(next(iter(rec0.cameras.values())).params[0]) / prior - 1
                 if abs(change) > bound:
                     info(f"  sfm: the refined focal length moved {100 * change:+.1f} % from the {hfov_source} prior "
                          f"(more than {100 * bound:.0f} %): mapping again with it fixed")
-                    return _map(cfg, db, image_dir, work / "maps", subset, len(names), False), 100 * change
+                    return _map(cfg, db, image_dir, work / "maps", subset, len(names), False, init_pair), 100 * change
             return models, None
+
+        def map_level(subset: list[str]):
+            """``map_with_prior``, then, where the model is bent, again from wider initial pairs: the straightest
+            model, its rejected focal change and the initial pair it was started from (None: the mapper's own)."""
+            models, rejected = map_with_prior(subset)
+            tilt = _tilt(models)
+            best = (tilt, models, rejected, None)
+            if not tilt > cfg.max_horizon_tilt_deg:
+                return best[1:]
+            pairs = colmap.wide_pairs(db, subset, cfg.reinit_pairs)
+            for pair in pairs:
+                info(f"  sfm: the model is bent ({best[0]:.1f} degrees from a level horizon): mapping again from "
+                     f"{pair[0]} and {pair[1]}")
+                models, rejected = map_with_prior(subset, pair)
+                tilt = _tilt(models)
+                if tilt < best[0]:
+                    best = (tilt, models, rejected, pair)
+                if not tilt > cfg.max_horizon_tilt_deg:
+                    break
+            return best[1:]
 
         keys = keyframes(names, step)
         if step > 1:
             info(f"  sfm: mapping {len(keys)} keyframes ({step} frames apart), then registering the other "
                  f"{len(names) - len(keys)} by absolute pose")
-        models, rejected = map_with_prior(keys)
+        models, rejected, init_pair = map_level(keys)
         rec, others = colmap.largest(models)
         timing["map_s"] = time.time() - t0
         t0 = time.time()
@@ -317,7 +351,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 prepare(db)
                 t0 = time.time()
                 keys, extra = names, {}
-                models, rejected = map_with_prior(keys)
+                models, rejected, init_pair = map_level(keys)
                 rec, others = colmap.largest(models)
                 timing["map_s"] += time.time() - t0
 
@@ -351,7 +385,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "focal_sigma_pct": None if sigma is None else 100 * sigma / focal,
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
-        "horizon_tilt_rms_deg": horizon_tilt(ps), "pose_priors": n_priors,
+        "horizon_tilt_rms_deg": horizon_tilt(ps), "initial_pair": list(init_pair) if init_pair else None,
+        "pose_priors": n_priors,
         "keyframe_step": step if len(keys) < len(names) else 1, "keyframes": len(keys),
         "registered_by_absolute_pose": by_pose, "matched_pairs": len(plan),
     }
@@ -557,15 +592,17 @@ def keyframes(names: list[str], step: int) -> list[str]:
     return list(names[::max(step, 1)])
 
 
-def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, subset: list[str], n_all: int, refine_focal: bool) -> dict:
-    """Incremental mapping of ``subset`` of the database's ``n_all`` frames."""
+def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, subset: list[str], n_all: int, refine_focal: bool,
+         init_pair: tuple[str, ...] = ()) -> dict:
+    """Incremental mapping of ``subset`` of the database's ``n_all`` frames (from ``init_pair`` when given)."""
     from . import colmap
 
     remove(maps)
     bar = iter(progress(range(len(subset)), "sfm: mapping keyframes" if len(subset) < n_all else "sfm: registering frames"))
     next(bar, None)
     models = colmap.incremental_map(db, image_dir, maps, map_options(cfg, refine_focal,
-                                                                    tuple(subset) if len(subset) < n_all else ()),
+                                                                    tuple(subset) if len(subset) < n_all else (),
+                                                                    init_pair),
                                     on_image=lambda: next(bar, None))
     for _ in bar:
         pass
@@ -582,12 +619,13 @@ def adjust_registered(cfg: Config, db: Path, rec, extra: dict, refined: bool) ->
                                          max_observations=cfg.final_ba_max_observations)
 
 
-def map_options(cfg: Config, refine_focal: bool, image_names: tuple[str, ...] = ()):
-    """The incremental mapper's options for these settings (``image_names``: map only these)."""
+def map_options(cfg: Config, refine_focal: bool, image_names: tuple[str, ...] = (), init_pair: tuple[str, ...] = ()):
+    """The incremental mapper's options for these settings (``image_names``: map only these; ``init_pair``: start
+    from these two)."""
     from . import colmap
 
     return colmap.MapOptions(
-        image_names=image_names, threads=cfg.map_threads, refine_focal=refine_focal,
+        image_names=image_names, init_pair=init_pair, threads=cfg.map_threads, refine_focal=refine_focal,
         refine_extra=refine_focal and cfg.refine_distortion, prior_position=cfg.pose_priors, seed=cfg.seed,
         global_ba_ratio=cfg.global_ba_ratio, init_min_tri_angle_deg=cfg.init_min_tri_angle_deg,
         global_ba_function_tolerance=cfg.global_ba_function_tolerance, global_ba_iterations=cfg.global_ba_iterations,
@@ -605,6 +643,14 @@ def _prior_positions(frames: dict) -> dict[str, np.ndarray]:
         return {}
     en = enu(lat, lon, float(np.mean(lat[ok])), float(np.mean(lon[ok])))
     return {n: np.r_[en[i], alt[i]] for i, n in enumerate(frames["image_name"]) if ok[i]}
+
+
+def _tilt(models: dict) -> float:
+    """``horizon_tilt`` of the largest of ``models`` (NaN for none)."""
+    from . import colmap
+
+    rec, _ = colmap.largest(models)
+    return horizon_tilt(colmap.poses(rec)) if rec is not None else float("nan")
 
 
 def horizon_tilt(ps: dict) -> float:

@@ -208,6 +208,38 @@ def test_a_refined_focal_length_is_bounded_by_what_states_the_prior(tiny_build, 
     assert 0 < default["focal_sigma_pct"] < 1.0, default["focal_sigma_pct"]
 
 
+def test_a_bent_model_is_mapped_again_from_the_widest_pairs(tiny_build, tmp_path):
+    """A model further from a level horizon than ``max_horizon_tilt_deg`` is mapped again from the verified pairs
+    farthest apart (``colmap.wide_pairs``: an essential or fundamental matrix, not a homography, and the inliers the
+    mapper asks of an initial pair). At 0 degrees every model counts as bent, so each pair is tried: the mapper must
+    start from the pair the stage names, and the model it keeps must still hold every frame near level (measured:
+    tiny's widest pairs are 16 frames apart, starting at frames 18 and 9; the model kept lies 0.05 degrees from
+    level)."""
+    import re
+
+    import pycolmap
+
+    from aatrack_build import colmap
+
+    _copy(tiny_build, tmp_path)
+    lay = _sfm_with(tiny_build, tmp_path, {"max_horizon_tilt_deg": 0.0, "reinit_pairs": 2}).layout
+    rep = json.loads((lay.sfm / "report.json").read_text())
+    names = schema.read_parquet(lay.frames, "frames").to_pydict()["image_name"]
+    db = next((lay.dir / ".cache" / "sfm").glob("matches-*.db"))
+    pairs = colmap.wide_pairs(db, names, 2)
+    gaps = {names.index(b) - names.index(a) for a, b in pairs}
+    print(f"wide pairs {pairs}, initial pair {rep['initial_pair']}, tilt {rep['horizon_tilt_rms_deg']:.3f}")
+    assert len(pairs) == 2 and len(gaps) == 1 and gaps.pop() >= 16, pairs
+    assert abs(names.index(pairs[0][0]) - names.index(pairs[1][0])) >= 8  # spread over the sequence
+    assert rep["initial_pair"] in [list(q) for q in pairs]
+    assert rep["registered"] == 40 and rep["horizon_tilt_rms_deg"] < 1.0, rep
+    with pycolmap.Database.open(str(db)) as d:
+        ids = {im.name: im.image_id for im in d.read_all_images()}
+    log = "".join(f.read_text(errors="replace") for f in (lay.sfm / "log").glob("*INFO*"))
+    started = re.findall(r"Registering initial image pair #(\d+) and #(\d+)", log)
+    assert (str(ids[rep["initial_pair"][0]]), str(ids[rep["initial_pair"][1]])) in started, started
+
+
 def test_the_focal_length_s_sigma_from_a_subset_of_frames_matches_all_of_them(tiny_build):
     """``colmap.focal_sigma`` measures a long model on evenly spaced frames (the others' observations taken out)
     and scales by the square root of the frame ratio; on tiny's 40 frames, 10 and 20 of them give the figure of all
