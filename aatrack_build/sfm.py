@@ -117,8 +117,9 @@ class Config:
     COLMAP searches all pairs again each time; 4 saves about 30 s per sequence)."""
     max_horizon_tilt_deg: float = 2.0
     """A model whose cameras' x axes lie further than this (RMS) from one plane is bent (``horizon_tilt``): a gimbal
-    holds the horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``), and the generated
-    sequences' models lie 0.15-0.36 degrees from level. The stage then maps again from other initial pairs
+    holds the horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``), and the models of
+    the first, sixth and seventh sweeps' 24 variants and seq0/seq1 lie 0.03-0.90 degrees from level (median 0.25;
+    the 0.90 is 5807, a forward pass), so none of them is mapped again. The stage then maps again from other initial pairs
     (``reinit_pairs``) and keeps the straightest model. A nearly planar scene seen from two nearby frames gives a
     homography with two poses, and the mapper's own initial pair (two frames 16 keyframes apart) can be the wrong one:
     on UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130 degrees in
