@@ -39,7 +39,11 @@ class Config:
     depth maps' ground AbsRel read 1.4 %. On the sixth and first sweeps' builds and seq0/seq1 no other outcome
     changes: the range is 1.0-1.5 times the height.)"""
     min_depth_coverage: float = 0.95
-    """Fraction of a depth map's cells that must be valid."""
+    """Fraction of the cells of a depth map that must be valid, among those whose ray meets the ground plane nearer
+    than the depth stage's ``max_ground_range_m`` (``ground_cells``): a view that takes in the horizon has sky and
+    far land in it that no ground can cover (UAV123 truck4, looking some 20 degrees down: 56 % of its worst frame's
+    cells are valid, 91 % of those that see the plane within 400 m, where the local ground falls away from the plane
+    in the far field). Looking down, every cell is such a cell (seq0, seq1, the sweep: 100 % either way)."""
     min_tracks: int = 1
     # against truth (generated sequences)
     max_camera_error_sim3_pct_of_path: float = 0.5
@@ -73,6 +77,22 @@ def ground_range(po: dict) -> float:
     h = np.array(po["centre"], float)[reg, 2]
     down = np.array([-qvec_to_rotmat(q)[2, 2] for q in np.asarray(po["qvec"], float)[reg]])
     return float(np.median(np.where(down > np.sin(np.radians(3.0)), h / np.maximum(down, 1e-6), h)))
+
+
+def ground_cells(po: dict, i: int, grid: tuple[int, int], stride: int, max_range_m: float) -> np.ndarray:
+    """The cells of row ``i``'s depth grid (``grid``: height, width; cell centres ``stride`` pixels apart, as the
+    depth stage bakes them) whose ray meets the ground plane (ground frame, z = 0) nearer than ``max_range_m``."""
+    from aatrack_core.geometry import qvec_to_rotmat
+
+    gh, gw = grid
+    v, u = np.mgrid[0:gh, 0:gw]
+    x = ((u + 0.5) * stride - po["cx"][i]) / po["fx"][i]
+    y = ((v + 0.5) * stride - po["cy"][i]) / po["fy"][i]
+    rays = np.stack([x, y, np.ones_like(x)], -1) @ qvec_to_rotmat(po["qvec"][i])  # world directions, R^T d
+    down = -rays[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = po["centre"][i][2] / down
+    return (down > 0) & (t * np.linalg.norm(rays, axis=-1) < max_range_m)
 
 
 def outputs(layout: Layout) -> list[Path]:
@@ -135,17 +155,24 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if di is not None and po is not None:
         c.add("depth for every registered frame", di["has_depth"] == po["registered"], int(sum(di["has_depth"])),
               int(sum(po["registered"])))
+        from .depth import Config as DepthConfig
+
         cov, wrong = [], []
+        built = json.loads(layout.effective_config.read_text()) if layout.effective_config.exists() else {}
+        far = float(built.get("stages", {}).get("depth", {}).get("max_ground_range_m", DepthConfig().max_ground_range_m))
+        row = {f: i for i, f in enumerate(po["frame"])}
         for f, ok, name, gw, gh in zip(di["frame"], di["has_depth"], di["file"], di["grid_width"], di["grid_height"]):
             if not ok:
                 continue
             try:
                 with np.load(layout.depth / name) as z:
                     d = z["depth"]
-                    v = np.unpackbits(z["valid"])[: gw * gh]
+                    v = np.unpackbits(z["valid"])[: gw * gh].astype(bool)
                 if d.shape != (gh, gw):
                     wrong.append(f"{name}: {d.shape} != {(gh, gw)}")
-                cov.append(v.mean())
+                seen = (ground_cells(po, row[f], (gh, gw), int(np.ceil(W / gw)), far).ravel() if fr is not None
+                        else np.ones(v.size, bool))
+                cov.append(float(v[seen].mean()) if seen.any() else 1.0)
             except (OSError, ValueError, KeyError) as e:
                 wrong.append(f"{name}: {e}")
         c.add("depth maps readable and of the indexed size", not wrong, len(wrong), 0, "; ".join(wrong[:3]))
