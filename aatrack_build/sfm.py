@@ -62,11 +62,14 @@ class Config:
     the weakly constrained direction of a nearly flat scene, not the lens. On two forward flights of the sweep
     (seeds 5102, 5103) the refined focal length ended 12 % and 8 % off the truth with priors 2.8 % and 2.7 % off
     (the altitude scale then erred by 3.3 % and 6.2 %, the GPS scale by 0.2 % and 0.3 %)."""
-    max_focal_change_default: float = 0.45
-    """The same bound when nothing states the lens (the prior is ``default_hfov_deg``): drone cameras span about
-    60-100 degrees, a focal length 0.7-1.45 times the default's, so only a move beyond that is the flat scene's
-    freedom. On UAV123 truck4 (no stated lens) the refinement moved the focal length by -24.9 % (pinhole) and
-    -23.6 % (one radial term) from the default prior, and the fixed default put half the cameras under the ground."""
+    default_hfov_range_deg: tuple[float, float] = (45.0, 110.0)
+    """When nothing states the lens (the prior is ``default_hfov_deg``) a refined focal length is kept while the
+    field of view it gives lies in this range: the wide cameras drones carry (AU-AIR's 80 degrees, DJI's 70-84), a
+    narrower gimbal lens and a wider action camera; a move beyond it is a flat scene's freedom, not a lens (UAV123
+    truck4's bent model asked for 129 degrees). It was a bound of 45 % on the focal length's change (60-100
+    degrees), which rejected truck4's straight model's +48.0 % (58.7 degrees, sigma 0.013 %): with the default
+    fixed its far ground fell 55 m below the plane (relief -54.9 to +20.6 m, 0.83 px, plane inliers 52.3 %, depth
+    coverage 0.914); refined, -4.6 to +2.0 m, 0.55 px, 71.7 %, and every check passes."""
     refine_distortion: bool = True
     """Refine the camera model's radial term(s) (SIMPLE_RADIAL's k) with the focal length, from 0: a drone's wide
     lens bends straight lines by a few pixels at the image's edge, and an unmodelled distortion bends the model.
@@ -125,7 +128,10 @@ class Config:
     on UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130 degrees in
     all) where the video's horizon hardly moves, 14.5 degrees from level. Neither the focal length (fixed at 60, 70,
     80 or 90 degrees wide), far points (triangulation angles down to 0.01 degree) nor the principal point straightened
-    it; initial pairs 128 keyframes apart did (0.36-0.47 degrees)."""
+    it; initial pairs 128 keyframes apart did (0.36-0.47 degrees). Where a refined focal length still leaves every
+    model bent, the most level one is mapped again with the prior fixed, and the more level of the two is kept
+    (UAV123 wakeboard7, water: 20.0 degrees at +65.9 %, 4.4 with the default fixed). Only models that register the
+    keyframes' bar of the subset compete."""
     reinit_pairs: int = 3
     """How many other initial pairs a bent model is mapped from (``colmap.wide_pairs``: the verified pairs farthest
     apart with an essential or fundamental matrix, spread over the sequence), stopping at the first that is level."""
@@ -247,6 +253,17 @@ RADIAL (k1 -0.080, k2 0.012), and OPENCV fell into fx 1020 / fy 330 px with 0.11
 from the mapper's initial pair (``Config.max_horizon_tilt_deg``)."""
 
 
+def focal_bounds(cfg: Config, width: int, prior_px: float, source: str) -> tuple[float, float, str]:
+    """The refined focal lengths (pixels) the stage keeps, and the rule in words: within ``max_focal_change`` of a
+    stated prior; within ``default_hfov_range_deg`` of field of view for the default one."""
+    if source != "default":
+        b = cfg.max_focal_change
+        return prior_px * (1 - b), prior_px * (1 + b), f"more than {100 * b:.0f} %"
+    narrow, wide = sorted(cfg.default_hfov_range_deg)
+    px = lambda deg: (width / 2) / np.tan(np.radians(deg) / 2)
+    return px(wide), px(narrow), f"a field of view outside {narrow:g}-{wide:g} degrees"
+
+
 def camera_params(cfg: Config, width: int, height: int, hfov_deg: float | None = None) -> list[float]:
     """COLMAP parameters of ``cfg.camera_model`` for the focal-length prior: the principal point at the centre,
     every distortion term 0 (pycolmap's own layout of each model)."""
@@ -294,7 +311,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         n_priors = prepare(db)
         t0 = time.time()
         prior = camera_params(cfg, W, H, hfov)[0]
-        bound = cfg.max_focal_change_default if hfov_source == "default" else cfg.max_focal_change
+        lo, hi, allowed = focal_bounds(cfg, W, prior, hfov_source)
 
         def map_with_prior(subset: list[str], init_pair: tuple[str, ...] = ()):
             """Map ``subset``; a refined focal length beyond the bound is rejected and the subset mapped again with
@@ -302,32 +319,50 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             models = _map(cfg, db, image_dir, work / "maps", subset, len(names), cfg.refine_focal, init_pair)
             rec0, _ = colmap.largest(models)
             if cfg.refine_focal and rec0 is not None:
-                change = float(next(iter(rec0.cameras.values())).params[0]) / prior - 1
-                if abs(change) > bound:
+                focal = float(next(iter(rec0.cameras.values())).params[0])
+                change = focal / prior - 1
+                if not lo <= focal <= hi:
                     info(f"  sfm: the refined focal length moved {100 * change:+.1f} % from the {hfov_source} prior "
-                         f"(more than {100 * bound:.0f} %): mapping again with it fixed")
+                         f"({allowed}): mapping again with it fixed")
                     return _map(cfg, db, image_dir, work / "maps", subset, len(names), False, init_pair), 100 * change
             return models, None
 
         def map_level(subset: list[str]):
-            """``map_with_prior``, then, where the model is bent, again from wider initial pairs: the straightest
-            model, its rejected focal change and the initial pair it was started from (None: the mapper's own)."""
-            models, rejected = map_with_prior(subset)
-            tilt = _tilt(models)
-            best = (tilt, models, rejected, None)
-            if not tilt > cfg.max_horizon_tilt_deg:
-                return best[1:]
-            pairs = colmap.wide_pairs(db, subset, cfg.reinit_pairs)
-            for pair in pairs:
-                info(f"  sfm: the model is bent ({best[0]:.1f} degrees from a level horizon): mapping again from "
-                     f"{pair[0]} and {pair[1]}")
-                models, rejected = map_with_prior(subset, pair)
+            """``map_with_prior``, then, where the model is bent, again from wider initial pairs, and, where the
+            refined focal length still leaves it bent, with the prior fixed: the most level model, its rejected focal
+            change and the initial pair it was started from (None: the mapper's own)."""
+            best = None
+
+            def level(models, rejected, pair) -> bool:
+                """Keep ``models`` if it is the most level so far among those that register the subset (the
+                keyframes' bar); whether it is level."""
+                nonlocal best
+                rec0, _ = colmap.largest(models)
+                whole = rec0 is not None and rec0.num_reg_images() >= cfg.keyframes_min_registered * len(subset)
                 tilt = _tilt(models)
-                if tilt < best[0]:
-                    best = (tilt, models, rejected, pair)
-                if not tilt > cfg.max_horizon_tilt_deg:
-                    break
-            return best[1:]
+                tilt = tilt if np.isfinite(tilt) else np.inf  # no model
+                if best is None or (not whole, tilt) < (not best[4], best[0]):
+                    best = (tilt, models, rejected, pair, whole)
+                return whole and tilt <= cfg.max_horizon_tilt_deg
+
+            def bent() -> str:
+                return (f"the model is bent ({best[0]:.1f} degrees from a level horizon)" if np.isfinite(best[0])
+                        else "no model")
+
+            if level(*map_with_prior(subset), None):
+                return best[1:4]
+            for pair in colmap.wide_pairs(db, subset, cfg.reinit_pairs):
+                info(f"  sfm: {bent()}: mapping again from {pair[0]} and {pair[1]}")
+                if level(*map_with_prior(subset, pair), pair):
+                    return best[1:4]
+            rec0, _ = colmap.largest(best[1])
+            if cfg.refine_focal and best[2] is None and rec0 is not None:
+                change = 100 * (float(next(iter(rec0.cameras.values())).params[0]) / prior - 1)
+                info(f"  sfm: {bent()} with the focal length refined ({change:+.1f} %): mapping again with the "
+                     f"{hfov_source} prior fixed")
+                level(_map(cfg, db, image_dir, work / "maps", subset, len(names), False, best[3] or ()), change,
+                      best[3])
+            return best[1:4]
 
         keys = keyframes(names, step)
         if step > 1:

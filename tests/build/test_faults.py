@@ -208,6 +208,18 @@ def test_a_refined_focal_length_is_bounded_by_what_states_the_prior(tiny_build, 
     assert 0 < default["focal_sigma_pct"] < 1.0, default["focal_sigma_pct"]
 
 
+def test_a_default_prior_s_refinement_is_bounded_by_a_field_of_view_range():
+    """With no stated lens the refined focal length is kept within ``default_hfov_range_deg`` (45-110 degrees):
+    UAV123 truck4's 1137 px at 1280 px wide (58.7 degrees) is a lens, its bent model's 306 px (129 degrees) is not.
+    A stated prior keeps its 5 %."""
+    from aatrack_build.sfm import Config, focal_bounds
+
+    lo, hi, words = focal_bounds(Config(), 1280, 768.15, "default")
+    assert lo < 1137.0 < hi and not lo < 306.0 < hi and "45-110 degrees" in words
+    assert lo == pytest.approx(640 / math.tan(math.radians(55))) and hi == pytest.approx(640 / math.tan(math.radians(22.5)))
+    assert focal_bounds(Config(), 1280, 1000.0, "manifest")[:2] == pytest.approx((950.0, 1050.0))
+
+
 def test_a_bent_model_is_mapped_again_from_the_widest_pairs(tiny_build, tmp_path):
     """A model further from a level horizon than ``max_horizon_tilt_deg`` is mapped again from the verified pairs
     farthest apart (``colmap.wide_pairs``: an essential or fundamental matrix, not a homography, and the inliers the
