@@ -41,9 +41,9 @@ class Config:
     min_depth_coverage: float = 0.95
     """Fraction of the cells of a depth map that must be valid, among those whose ray meets the ground plane nearer
     than the depth stage's ``max_ground_range_m`` (``ground_cells``): a view that takes in the horizon has sky and
-    far land in it that no ground can cover (UAV123 truck4, looking some 20 degrees down: 56 % of its worst frame's
-    cells are valid, 91 % of those that see the plane within 400 m, where the local ground falls away from the plane
-    in the far field). Looking down, every cell is such a cell (seq0, seq1, the sweep: 100 % either way)."""
+    far land in it that no ground can cover (UAV123 truck4, looking 10-16 degrees down: 52 % of its worst frame's
+    cells are valid, 99.6 % of those that see the plane within 400 m). Looking down, every cell is such a cell (seq0,
+    seq1, the sweep: 100 % either way)."""
     min_tracks: int = 1
     # against truth (generated sequences)
     max_camera_error_sim3_pct_of_path: float = 0.5
