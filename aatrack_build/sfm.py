@@ -131,7 +131,8 @@ class Config:
     it; initial pairs 128 keyframes apart did (0.36-0.47 degrees). Where a refined focal length still leaves every
     model bent, the most level one is mapped again with the prior fixed, and the more level of the two is kept
     (UAV123 wakeboard7, water: 20.0 degrees at +65.9 %, 4.4 with the default fixed). Only models that register the
-    keyframes' bar of the subset compete."""
+    keyframes' bar of the subset compete. A camera with no level horizon (handheld, FPV) maps up to
+    ``reinit_pairs`` + 2 times for this: set it to 180 to map once."""
     reinit_pairs: int = 3
     """How many other initial pairs a bent model is mapped from (``colmap.wide_pairs``: the verified pairs farthest
     apart with an essential or fundamental matrix, spread over the sequence), stopping at the first that is level."""
