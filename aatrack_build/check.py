@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -84,15 +85,22 @@ def ground_cells(po: dict, i: int, grid: tuple[int, int], stride: int, max_range
     depth stage bakes them) whose ray meets the ground plane (ground frame, z = 0) nearer than ``max_range_m``."""
     from aatrack_core.geometry import qvec_to_rotmat
 
-    gh, gw = grid
-    v, u = np.mgrid[0:gh, 0:gw]
-    x = ((u + 0.5) * stride - po["cx"][i]) / po["fx"][i]
-    y = ((v + 0.5) * stride - po["cy"][i]) / po["fy"][i]
-    rays = np.stack([x, y, np.ones_like(x)], -1) @ qvec_to_rotmat(po["qvec"][i])  # world directions, R^T d
-    down = -rays[..., 2]
+    rays, length = _grid_rays(tuple(grid), stride, *(float(po[k][i]) for k in ("fx", "fy", "cx", "cy")))
+    down = -(rays @ qvec_to_rotmat(po["qvec"][i])[:, 2])  # the world direction's fall, (R^T d)_z, per unit of d's z
     with np.errstate(divide="ignore", invalid="ignore"):
         t = po["centre"][i][2] / down
-    return (down > 0) & (t * np.linalg.norm(rays, axis=-1) < max_range_m)
+    return (down > 0) & (t * length < max_range_m)
+
+
+@lru_cache(maxsize=4)
+def _grid_rays(grid: tuple[int, int], stride: int, fx: float, fy: float, cx: float, cy: float):
+    """The camera rays (z = 1) through a grid's cell centres, (gh, gw, 3), and their lengths (read-only)."""
+    gh, gw = grid
+    v, u = np.mgrid[0:gh, 0:gw]
+    rays = np.stack([((u + 0.5) * stride - cx) / fx, ((v + 0.5) * stride - cy) / fy, np.ones((gh, gw))], -1)
+    length = np.linalg.norm(rays, axis=-1)
+    rays.flags.writeable = length.flags.writeable = False
+    return rays, length
 
 
 def outputs(layout: Layout) -> list[Path]:
