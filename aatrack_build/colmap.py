@@ -13,18 +13,21 @@ import pycolmap
 
 @contextlib.contextmanager
 def log_to(folder: Path):
-    """Send COLMAP's own log to files in ``folder`` instead of the terminal."""
+    """Send COLMAP's own log to files in ``folder`` instead of the terminal, its errors too (a candidate initial pair
+    that does not initialise logs one; the stage says what failed in its own words)."""
     folder.mkdir(parents=True, exist_ok=True)
-    old = (pycolmap.logging.logtostderr, pycolmap.logging.alsologtostderr, pycolmap.logging.minloglevel)
+    log = pycolmap.logging
+    old = (log.logtostderr, log.alsologtostderr, log.minloglevel, log.stderrthreshold)
     pycolmap.logging.logtostderr = False
     pycolmap.logging.alsologtostderr = False
     pycolmap.logging.minloglevel = 0
+    pycolmap.logging.stderrthreshold = 3  # FATAL only
     pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(folder / "colmap.INFO."))
     pycolmap.logging.set_log_destination(pycolmap.logging.WARNING, str(folder / "colmap.WARNING."))
     try:
         yield
     finally:
-        pycolmap.logging.logtostderr, pycolmap.logging.alsologtostderr, pycolmap.logging.minloglevel = old
+        log.logtostderr, log.alsologtostderr, log.minloglevel, log.stderrthreshold = old
 
 
 def _reader(camera_model: str, camera_params: list[float], mask_dir: Path | None = None) -> pycolmap.ImageReaderOptions:
