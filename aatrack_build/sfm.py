@@ -69,7 +69,8 @@ class Config:
     truck4's bent model asked for 129 degrees). It was a bound of 45 % on the focal length's change (60-100
     degrees), which rejected truck4's straight model's +48.0 % (58.7 degrees, sigma 0.013 %): with the default
     fixed its far ground fell 55 m below the plane (relief -54.9 to +20.6 m, 0.83 px, plane inliers 52.3 %, depth
-    coverage 0.914); refined, -4.6 to +2.0 m, 0.55 px, 71.7 %, and every check passes."""
+    coverage 0.914); refined, -4.6 to +2.0 m, 0.55 px, 71.7 %, and every check passes. Held out: UAV123 building4
+    refines to 59.6 degrees (+45.5 %, from a wide initial pair), person12_1 to 68.4 (+22.7 %)."""
     refine_distortion: bool = True
     """Refine the camera model's radial term(s) (SIMPLE_RADIAL's k) with the focal length, from 0: a drone's wide
     lens bends straight lines by a few pixels at the image's edge, and an unmodelled distortion bends the model.
