@@ -120,11 +120,11 @@ class Config:
     """Triangulation angle the initial pair needs (COLMAP default 16: a drone's small baselines fail that twice and
     COLMAP searches all pairs again each time; 4 saves about 30 s per sequence)."""
     max_horizon_tilt_deg: float = 2.0
-    """A model whose cameras' x axes lie further than this (RMS) from one plane is bent (``horizon_tilt``): a gimbal
-    holds the horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``), and the models of
-    the first, sixth and seventh sweeps' 24 variants and seq0/seq1 lie 0.03-0.90 degrees from level (median 0.25;
-    the 0.90 is 5807, a forward pass), so none of them is mapped again. The stage then maps again from other initial pairs
-    (``reinit_pairs``) and keeps the straightest model. A nearly planar scene seen from two nearby frames gives a
+    """A model whose cameras' x axes lie further than this (RMS) from one plane is bent (``horizon_tilt``), and the
+    stage maps it again from other initial pairs (``reinit_pairs``), keeping the most level model. A gimbal holds the
+    horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``); the models of the first,
+    sixth and seventh sweeps' 24 variants and seq0/seq1 lie 0.03-0.90 degrees from level (median 0.25; the 0.90 is
+    5807, a forward pass), so none of them is mapped again. A nearly planar scene seen from two nearby frames gives a
     homography with two poses, and the mapper's own initial pair (two frames 16 keyframes apart) can be the wrong one:
     on UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130 degrees in
     all) where the video's horizon hardly moves, 14.5 degrees from level. Neither the focal length (fixed at 60, 70,
