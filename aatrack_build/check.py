@@ -43,8 +43,8 @@ class Config:
     """Fraction of the cells of a depth map that must be valid, among those whose ray meets the ground plane nearer
     than the depth stage's ``max_ground_range_m`` (``ground_cells``): a view that takes in the horizon has sky and
     far land in it that no ground can cover (UAV123 truck4, looking 10-16 degrees down: 52 % of its worst frame's
-    cells are valid, 99.6 % of those that see the plane within 400 m). Looking down, every cell is such a cell (seq0,
-    seq1, the sweep: 100 % either way)."""
+    cells are valid, 98.6 % of those whose plane depth is under 400 m). Looking down, every cell is such a cell
+    (seq0, seq1, the sweep: 100 % either way)."""
     min_tracks: int = 1
     # against truth (generated sequences)
     max_camera_error_sim3_pct_of_path: float = 0.5
@@ -82,25 +82,26 @@ def ground_range(po: dict) -> float:
 
 def ground_cells(po: dict, i: int, grid: tuple[int, int], stride: int, max_range_m: float) -> np.ndarray:
     """The cells of row ``i``'s depth grid (``grid``: height, width; cell centres ``stride`` pixels apart, as the
-    depth stage bakes them) whose ray meets the ground plane (ground frame, z = 0) nearer than ``max_range_m``."""
+    depth stage bakes them) whose ground-plane depth (``aatrack_core.depth.ground_depth``, z = 0 of the ground frame)
+    is nearer than ``max_range_m``: the cells the depth stage can make valid from the plane alone."""
+    from aatrack_core.depth import ground_depth
     from aatrack_core.geometry import qvec_to_rotmat
 
-    rays, length = _grid_rays(tuple(grid), stride, *(float(po[k][i]) for k in ("fx", "fy", "cx", "cy")))
-    down = -(rays @ qvec_to_rotmat(po["qvec"][i])[:, 2])  # the world direction's fall, (R^T d)_z, per unit of d's z
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = po["centre"][i][2] / down
-    return (down > 0) & (t * length < max_range_m)
+    fx, fy, cx, cy = (float(po[k][i]) for k in ("fx", "fy", "cx", "cy"))
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    R, t = qvec_to_rotmat(po["qvec"][i]), np.asarray(po["tvec"][i], float)
+    z = ground_depth(K, R, t, _cell_centres(tuple(grid), stride))
+    return (np.isfinite(z) & (z < max_range_m)).reshape(grid)
 
 
 @lru_cache(maxsize=4)
-def _grid_rays(grid: tuple[int, int], stride: int, fx: float, fy: float, cx: float, cy: float):
-    """The camera rays (z = 1) through a grid's cell centres, (gh, gw, 3), and their lengths (read-only)."""
+def _cell_centres(grid: tuple[int, int], stride: int) -> np.ndarray:
+    """The pixel centres of a depth grid's cells, row by row, as the depth stage bakes them (read-only)."""
     gh, gw = grid
-    v, u = np.mgrid[0:gh, 0:gw]
-    rays = np.stack([((u + 0.5) * stride - cx) / fx, ((v + 0.5) * stride - cy) / fy, np.ones((gh, gw))], -1)
-    length = np.linalg.norm(rays, axis=-1)
-    rays.flags.writeable = length.flags.writeable = False
-    return rays, length
+    uv = np.stack(np.meshgrid(np.arange(gw) * stride + stride / 2.0, np.arange(gh) * stride + stride / 2.0), -1)
+    uv = uv.reshape(-1, 2)
+    uv.flags.writeable = False
+    return uv
 
 
 def outputs(layout: Layout) -> list[Path]:
@@ -178,8 +179,10 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                     v = np.unpackbits(z["valid"])[: gw * gh].astype(bool)
                 if d.shape != (gh, gw):
                     wrong.append(f"{name}: {d.shape} != {(gh, gw)}")
-                seen = (ground_cells(po, row[f], (gh, gw), int(np.ceil(W / gw)), far).ravel() if fr is not None
-                        else np.ones(v.size, bool))
+                if v.all() or fr is None:  # every cell valid: nothing to leave out
+                    cov.append(float(v.mean()))
+                    continue
+                seen = ground_cells(po, row[f], (gh, gw), int(np.ceil(W / gw)), far).ravel()
                 cov.append(float(v[seen].mean()) if seen.any() else 1.0)
             except (OSError, ValueError, KeyError) as e:
                 wrong.append(f"{name}: {e}")

@@ -69,7 +69,7 @@ class Config:
     truck4's bent model asked for 129 degrees). It was a bound of 45 % on the focal length's change (60-100
     degrees), which rejected truck4's straight model's +48.0 % (58.7 degrees, sigma 0.013 %): with the default
     fixed its far ground fell 55 m below the plane (relief -54.9 to +20.6 m, 0.83 px, plane inliers 52.3 %, depth
-    coverage 0.914); refined, -4.6 to +2.0 m, 0.55 px, 71.7 %, and every check passes. Held out: UAV123 building4
+    coverage 0.889); refined, -4.6 to +2.0 m, 0.55 px, 71.7 %, and every check passes. Held out: UAV123 building4
     refines to 59.6 degrees (+45.5 %, from a wide initial pair), person12_1 to 68.4 (+22.7 %)."""
     refine_distortion: bool = True
     """Refine the camera model's radial term(s) (SIMPLE_RADIAL's k) with the focal length, from 0: a drone's wide
@@ -125,11 +125,11 @@ class Config:
     horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``); the models of the first,
     sixth and seventh sweeps' 24 variants and seq0/seq1 lie 0.03-0.90 degrees from level (median 0.25; the 0.90 is
     5807, a forward pass), so none of them is mapped again. A nearly planar scene seen from two nearby frames gives a
-    homography with two poses, and the mapper's own initial pair (two frames 16 keyframes apart) can be the wrong one:
-    on UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130 degrees in
-    all) where the video's horizon hardly moves, 14.5 degrees from level. Neither the focal length (fixed at 60, 70,
+    homography with two poses, and the mapper's own initial pair (frames 81 and 97, 16 frames apart) can be the
+    wrong one: on UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130
+    degrees in all) where the video's horizon hardly moves, 14.5 degrees from level. Neither the focal length (fixed at 60, 70,
     80 or 90 degrees wide), far points (triangulation angles down to 0.01 degree) nor the principal point straightened
-    it; initial pairs 128 keyframes apart did (0.36-0.47 degrees). Where a refined focal length still leaves every
+    it; initial pairs 128 frames apart did (0.36-0.47 degrees). Where a refined focal length still leaves every
     model bent, the most level one is mapped again with the prior fixed, and the more level of the two is kept
     (UAV123 wakeboard7, water: 20.0 degrees at +65.9 %, 4.4 with the default fixed). Only models that register the
     keyframes' bar of the subset compete. A camera with no level horizon (handheld, FPV) maps up to

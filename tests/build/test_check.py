@@ -139,23 +139,25 @@ def test_the_plane_check_is_relative_to_the_range_along_the_view():
 
 def test_depth_coverage_counts_the_cells_that_see_the_ground_within_range():
     """A camera 50 m up looking 20 degrees below the horizon sees the sky above it and ground out to the horizon:
-    the cells the coverage counts are those whose ray meets the plane nearer than the range, so a row's cells are
-    in exactly where its ray's depression angle asin(50 / range) is reached (the grid's rows are 4 px apart here)."""
+    the cells the coverage counts are those whose ground lies nearer than the range along the optical axis (the
+    depth stage's z-depth), so a row's cells are in where 50 / sin(depression) * cos(off-axis angle) is under it,
+    all across the row for a level camera (the grid's rows are 4 px apart here)."""
     from aatrack_build.check import ground_cells
     from aatrack_core.geometry import rotmat_to_qvec
+
+    def pose(R, C):
+        return {"qvec": [rotmat_to_qvec(R)], "tvec": [-R @ np.asarray(C)], "centre": [C],
+                "fx": [500.0], "fy": [500.0], "cx": [320.0], "cy": [180.0]}
 
     t = np.radians(20.0)
     z = np.array([0.0, np.cos(t), -np.sin(t)])
     x = np.array([1.0, 0.0, 0.0])
-    po = {"qvec": [rotmat_to_qvec(np.array([x, np.cross(z, x), z]))], "centre": [[0.0, 0.0, 50.0]],
-          "fx": [500.0], "fy": [500.0], "cx": [320.0], "cy": [180.0]}
-    cells = ground_cells(po, 0, (90, 160), 4, 400.0)
-    v = (np.arange(90) + 0.5) * 4
-    depression = t + np.arctan((v - 180.0) / 500.0)  # each row's centre ray, below the horizon
-    # along the middle column's rays (2 px off the centre) the ground lies 50 / sin(depression) away
-    want = (depression > 0) & (50.0 / np.sin(np.clip(depression, 1e-9, None)) < 400.0)
-    assert (cells[:, 80] == want).all() and 0 < want.sum() < 90
-    assert not cells[0].any() and cells[-1].all()  # sky at the top, ground all across at the bottom
-    assert cells.sum(0)[0] < cells.sum(0)[80]  # an edge column's rays are longer
-    looking_down = {**po, "qvec": [rotmat_to_qvec(np.array([x, [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]))]}
-    assert ground_cells(looking_down, 0, (90, 160), 4, 400.0).all()
+    cells = ground_cells(pose(np.array([x, np.cross(z, x), z]), [0.0, 0.0, 50.0]), 0, (90, 160), 4, 400.0)
+    v = np.arange(90) * 4 + 2.0
+    off = np.arctan((v - 180.0) / 500.0)  # each row's ray below the optical axis
+    depression = t + off
+    want = (depression > 0) & (50.0 / np.sin(np.clip(depression, 1e-9, None)) * np.cos(off) < 400.0)
+    assert 0 < want.sum() < 90 and (cells == want[:, None]).all()
+    down = np.array([x, [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+    assert ground_cells(pose(down, [5.0, -3.0, 50.0]), 0, (90, 160), 4, 400.0).all()
+    assert not ground_cells(pose(down, [5.0, -3.0, 500.0]), 0, (90, 160), 4, 400.0).any()  # all beyond the range

@@ -226,7 +226,7 @@ def test_a_bent_model_is_mapped_again_from_the_widest_pairs(tiny_build, tmp_path
     mapper asks of an initial pair). At 0 degrees every model counts as bent, so each pair is tried: the mapper must
     start from the pair the stage names, and the model it keeps must still hold every frame near level (measured:
     tiny's widest pairs are 16 frames apart, starting at frames 18 and 9; the model kept lies 0.05 degrees from
-    level)."""
+    level, its cameras 0.072 % of the path from the truth's after a similarity, against the check's 0.5 %)."""
     import re
 
     import pycolmap
@@ -245,6 +245,16 @@ def test_a_bent_model_is_mapped_again_from_the_widest_pairs(tiny_build, tmp_path
     assert abs(names.index(pairs[0][0]) - names.index(pairs[1][0])) >= 8  # spread over the sequence
     assert rep["initial_pair"] in [list(q) for q in pairs]
     assert rep["registered"] == 40 and rep["horizon_tilt_rms_deg"] < 1.0, rep
+    # and it is right, against the generator's truth: the camera centres after a similarity, under the check's bar
+    from aatrack_build.quality import align
+
+    truth = np.array(schema.read_parquet(lay.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])
+    got = np.array(schema.read_parquet(lay.poses_sfm, "poses").to_pydict()["centre"])
+    s, R, t = align(got, truth, True)
+    err = 100 * np.sqrt(np.mean(np.sum((s * got @ R.T + t - truth) ** 2, 1))) / np.sum(
+        np.linalg.norm(np.diff(truth, axis=0), axis=1))
+    print(f"camera error {err:.4f} % of the path")
+    assert err < 0.5
     with pycolmap.Database.open(str(db)) as d:
         ids = {im.name: im.image_id for im in d.read_all_images()}
     log = "".join(f.read_text(errors="replace") for f in (lay.sfm / "log").glob("*INFO*"))
