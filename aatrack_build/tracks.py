@@ -107,6 +107,20 @@ class Config:
     stitch_max_unexplained_frac: float = 0.2
     """... and at most this fraction of the gap's frames (plus one) would have shown the object in plain view:
     well inside the image, big enough to detect and not behind structure in the depth map."""
+    stitch_standing_any_gap: bool = True
+    """Two tracklets that both stand still in one place (``_standing_pair``: each spans less than the moving
+    rule's ``moving_min_extent_m``, and their median positions lie that close) may be joined across a gap of any
+    length, past ``stitch_max_s``: a vehicle that stood there before and stands there after was there while
+    hidden, however long a canopy or the drifting view hid it. The wait adds nothing to such a join's cost, so the
+    parked car's own earlier tracklet takes its later one before a car that drove under the same tree can. Found on
+    the eighth sweep's tune-half 6006 (a hover over a parking lot): a car driving under a canopy at 6.5 m/s was
+    joined, 3 s on, to a parked car coming out from under it after 18 s hidden, and the pair read as one moving
+    track. The tracks stage rerun on the builds of the first, sixth, seventh and eighth sweeps (32 variants) and
+    seq0/seq1, without -> with: tune half 6006 IDF1 0.829 -> 0.978 (occlusion F1 0.952 -> 0.941), 5906 IDF1 0.948
+    -> 0.946 and occlusion F1 0.922 -> 0.919 (a parked car already joined to a passer-by gains its own later
+    boxes), 6004 occlusion F1 0.936 -> 0.934; the held-out half and seq0/seq1 unchanged. Measured beside it and not
+    kept: a cost for the change of speed across the gap (3 m/s^2 as the unit), which moved no tune-half figure and
+    lowered held-out 6003 IDF1 0.866 -> 0.821 (6005 0.965 -> 0.971, seq0 0.982 -> 0.981)."""
     link_max_gap_s: float = 1.0
     """Frame-to-frame linking bridges missing detections for at most this long (5 frames at 5 fps); longer gaps are
     left to stitching, which checks that the object could have been hidden."""
@@ -580,12 +594,15 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
         v_start = np.linalg.norm(d_start) / max(f[k] - f[0], 1) * fps
         info_.append({"f0": f[0], "f1": f[-1], "p0": P[0], "p1": P[-1], "v0": v_start, "v1": v_end,
                       "d0": d_start, "d1": d_end,
-                      "c": colour[g].mean(0), "cls": np.bincount(np.array(det["class_id"])[g]).argmax()})
+                      "c": colour[g].mean(0), "cls": np.bincount(np.array(det["class_id"])[g]).argmax(),
+                      "still": ground_motion(f, P, fps, cfg)[0] < cfg.moving_min_extent_m,
+                      "at": np.median(P, 0)})
     cand = []
     for a, A in enumerate(info_):
         for b, B in enumerate(info_):
             dt = B["f0"] - A["f1"]
-            if a == b or dt < 1 or dt > cfg.stitch_max_s * fps or A["cls"] != B["cls"]:
+            parked = cfg.stitch_standing_any_gap and _standing_pair(A, B, cfg)
+            if a == b or dt < 1 or (dt > cfg.stitch_max_s * fps and not parked) or A["cls"] != B["cls"]:
                 continue
             need = np.linalg.norm(B["p0"] - A["p1"]) / dt * fps
             lo, hi = sorted((A["v1"], B["v0"]))
@@ -600,7 +617,8 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
                 continue
             if -cfg.stitch_speed_drop_ms <= dv_signed <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour and (
                     plausible is None or plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"]))):
-                cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + dt / (cfg.stitch_max_s * fps), a, b))
+                wait = 0.0 if parked else dt / (cfg.stitch_max_s * fps)  # a standing car's wait is no evidence
+                cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + wait, a, b))
     nxt, prv = {}, {}
     for _, a, b in sorted(cand):
         if a not in nxt and b not in prv:
@@ -634,6 +652,14 @@ def _stays(A: dict, B: dict, cfg: Config) -> bool:
     the other fifteen the same."""
     return (max(A["v1"], B["v0"]) >= cfg.stitch_heading_min_speed_ms
             or np.linalg.norm(B["p0"] - A["p1"]) <= cfg.moving_min_extent_m)
+
+
+def _standing_pair(A: dict, B: dict, cfg: Config) -> bool:
+    """Do tracklets ``A`` and ``B`` both stand still (their paths span less than the moving rule's
+    ``moving_min_extent_m``, ``ground_motion``) in one place (their median positions that close;
+    ``stitch_standing_any_gap``)? The whole tracklet, not its end: a box cut by a canopy's edge slides its cast as
+    the car goes under, so a parked car's last detections can read as motion."""
+    return A["still"] and B["still"] and np.linalg.norm(B["at"] - A["at"]) <= cfg.moving_min_extent_m
 
 
 def _forward(chord: np.ndarray, heading: np.ndarray, speed: float, cfg: Config) -> bool:

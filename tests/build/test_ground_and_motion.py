@@ -183,6 +183,25 @@ def test_stitching_does_not_join_two_vehicles_standing_in_different_places():
     assert _stitch_two(cfg, fps, standing, [(8.0 + k / fps, 6.0 + 1.5 * k / fps) for k in range(25)])
 
 
+def test_a_parked_car_hidden_longer_than_the_stitching_gap_is_joined_to_itself_not_to_a_passer_by():
+    fps = 5.0
+    parked = lambda t0: [(t0 + k / fps, 0.02 * (k % 3)) for k in range(25)]  # noqa: E731 - 5 s at rest at x = 0
+    cfg = tracks.Config()
+    gap = 3 * cfg.stitch_max_s
+    assert _stitch_two(cfg, fps, parked(0.0), parked(5.0 + gap))
+    assert not _stitch_two(tracks.Config(stitch_standing_any_gap=False), fps, parked(0.0), parked(5.0 + gap))
+    # a car driving at 5 m/s that goes under the same tree 3 s before the parked car comes out: the speeds allow
+    # either join, and the parked car's own earlier tracklet takes its later one
+    t_hide = 5.0 + gap - 3.0
+    passer = [(t_hide - 2.0 + k / fps, -15.0 + 5.0 * (k + 1) / fps) for k in range(10)]
+    rows = parked(0.0) + passer + parked(5.0 + gap)
+    det = {"frame": [int(round(t * fps)) for t, _ in rows], "class_id": [1] * len(rows)}
+    xy = np.array([[x, 0.0] for _, x in rows])
+    g1, g2, g3 = list(range(25)), list(range(25, 35)), list(range(35, 60))
+    assert sorted(tracks.stitch([g1, g2, g3], det, xy, np.zeros((len(rows), 3)), cfg, fps)) == [g1 + g3, g2]
+    assert tracks.stitch([g2, g3], det, xy, np.zeros((len(rows), 3)), cfg, fps) == [g2 + g3]  # alone, it may
+
+
 def test_stitching_joins_the_two_parts_of_a_car_that_linking_split_in_consecutive_frames():
     fps = 5.0
     car = [(k / fps, 6.0 * k / fps) for k in range(20)]  # 6 m/s; linking lost it between frames 9 and 10
