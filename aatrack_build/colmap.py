@@ -102,6 +102,30 @@ def clear_matches(db: Path) -> None:
         d.clear_two_view_geometries()
 
 
+def feature_counts(db: Path) -> dict[str, int]:
+    """Keypoints per image name."""
+    with pycolmap.Database.open(str(db)) as d:
+        return {im.name: int(d.num_keypoints_for_image(im.image_id)) for im in d.read_all_images()}
+
+
+def extract_again(db: Path, image_dir: Path, names: list[str], camera_model: str, camera_params: list[float],
+                  max_features: int, threads: int, first_octave: int, mask_dir: Path | None = None) -> None:
+    """Replace these images' features with SIFT's from ``first_octave``, in a database without matches (matches
+    index the keypoints they replace)."""
+    import sqlite3
+
+    with pycolmap.Database.open(str(db)) as d:
+        if d.num_matches() or d.num_verified_image_pairs():
+            raise ValueError(f"{db}: matched already; its features cannot be replaced")
+        ids = [(im.image_id,) for im in d.read_all_images() if im.name in set(names)]
+    con = sqlite3.connect(db)  # COLMAP's extractor skips an image whose keypoints are stored
+    with con:
+        con.executemany("DELETE FROM keypoints WHERE image_id = ?", ids)
+        con.executemany("DELETE FROM descriptors WHERE image_id = ?", ids)
+    con.close()
+    extract(db, image_dir, names, camera_model, camera_params, max_features, threads, first_octave, mask_dir)
+
+
 def image_names_in_db(db: Path) -> list[str]:
     if not db.exists():
         return []

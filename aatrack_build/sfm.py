@@ -100,6 +100,19 @@ class Config:
     masks and options) extracted in 19.3 instead of 30.3 s, matched in 18.2 instead of 39.3 s and mapped in 37.0
     instead of 111.1 s, but with 2,772 instead of 6,308 points, camera error 0.042 instead of 0.030 % of the path
     and the focal length +0.80 instead of +0.36 % off the truth."""
+    min_frame_features: int = 200
+    """Where the model leaves frames out (fewer than ``keyframes_min_registered`` of them registered), the frames
+    whose extraction found fewer features than this are extracted again from the octave below ``first_octave`` (the
+    image doubled, as COLMAP's default does for small images), their features replace the first, and every frame is
+    matched and mapped again; the model that registers more frames is kept. 200 is twice the 100 inliers COLMAP
+    asks of an initial pair (``init_min_num_inliers``): neighbouring frames of a drone video share about half their
+    features at best. Low-texture ground seen from low up gives such frames: the ninth sweep's tune-half 6106 (a
+    forward pass 18 m over a crossroads, 640x360) found a median of 214 features a frame and 77-116 where its view
+    crossed grass and bare earth, and its model broke there (173 of 200 frames registered, the stage stopped); with
+    its 91 such frames extracted again every frame registered (camera error 0.076 % of the path). Applied to every
+    sequence with such frames, not only where the model breaks, it moved tune-half 5002's focal length by 4 % (scale
+    1.65 -> 5.62 %, occlusion F1 0.913 -> 0.756; docs/measurements.md, "A ninth sweep"), so frames that registered
+    keep their features. 0 turns it off."""
     overlap: int = 8
     """Sequential matching: each frame is matched with the next `overlap` frames ..."""
     quadratic_overlap: bool = True
@@ -392,6 +405,27 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 models, rejected, init_pair = map_level(keys)
                 rec, others = colmap.largest(models)
                 timing["map_s"] += time.time() - t0
+        registered = (rec.num_reg_images() if rec is not None else 0) + len(extra)
+        counts = colmap.feature_counts(db)
+        sparse = [n for n in names if counts[n] < cfg.min_frame_features]
+        if registered < cfg.keyframes_min_registered * len(names) and sparse:
+            info(f"  sfm: {registered} of {len(names)} frames registered: extracting the {len(sparse)} with fewer "
+                 f"than {cfg.min_frame_features} features again from the image doubled, and mapping every frame")
+            plan2 = plan | match_plan(cfg, names, 1)
+            db_first = db  # map_level maps ``db``
+            db, more = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan2, again=sparse)
+            timing["match_s"] = timing.get("match_s", 0.0) + more.get("match_s", 0.0)
+            prepare(db)
+            t0 = time.time()
+            found = map_level(names)
+            rec2, others2 = colmap.largest(found[0])
+            timing["map_s"] += time.time() - t0
+            if rec2 is not None and rec2.num_reg_images() > registered:
+                plan, keys, extra, rec, others = plan2, names, {}, rec2, others2
+                models, rejected, init_pair = found
+                timing["low_texture_frames"] = len(sparse)
+            else:
+                db = db_first
 
     by_pose = len(extra)
     refined = cfg.refine_focal and rejected is None
@@ -423,6 +457,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "focal_sigma_pct": None if sigma is None else 100 * sigma / focal,
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
+        "low_texture_frames": timing.pop("low_texture_frames", 0),
         "horizon_tilt_rms_deg": horizon_tilt(ps), "initial_pair": list(init_pair) if init_pair else None,
         "pose_priors": n_priors,
         "keyframe_step": step if len(keys) < len(names) else 1, "keyframes": len(keys),
@@ -508,15 +543,16 @@ def match_plan(cfg: Config, names: list[str], step: int) -> set[tuple[str, str]]
 
 
 def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: list[str], W: int, H: int,
-                          work: Path, log: Path, pairs: set[tuple[str, str]], base: Path | None = None
-                          ) -> tuple[Path, dict]:
+                          work: Path, log: Path, pairs: set[tuple[str, str]], base: Path | None = None,
+                          again: list[str] | None = None) -> tuple[Path, dict]:
     """The matched database for these frames and settings, from the stage's cache when one was made before.
 
     Features are keyed by the frames' pixels, the detection boxes (they make the masks) and ``FEATURE_KEYS``; matches by the
     features' key and the matched ``pairs``, which are matched on a copy of ``base`` (a matched database of the same
     features) when given, so the pairs it holds are not matched again. A killed run resumes from the last database
-    finished: each is written under a temporary name and renamed when complete. Returns the database and the phases'
-    times (``reused`` lists the phases taken from the cache)."""
+    finished: each is written under a temporary name and renamed when complete. ``again``: frames whose features
+    are extracted again from the octave below (``Config.min_frame_features``), on a copy of the features made
+    without it. Returns the database and the phases' times (``reused`` lists the phases taken from the cache)."""
     from . import colmap
 
     from . import vehicle_mask
@@ -528,6 +564,9 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
                     "boxes": vehicle_mask.boxes_digest(layout.detections) if cfg.mask_vehicles else None,
                     "code": code_version(vehicle_mask) if cfg.mask_vehicles else None,
                     **{k: c[k] for k in FEATURE_KEYS}})
+    first = None
+    if again:
+        first, fkey = fkey, _digest({"features": fkey, "again": sorted(again)})
     mkey = _digest({"features": fkey, "pairs": sorted(pairs)})
     cache = layout.cache("sfm")
     cache.mkdir(parents=True, exist_ok=True)
@@ -535,7 +574,21 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
     meta = cache / f"features-{fkey}.json"
     timing: dict = {"reused": []}
     with colmap.log_to(log):
-        if not mdb.exists() and not fdb.exists():
+        if again and not mdb.exists() and not fdb.exists():
+            t0 = time.time()
+            tmp = cache / f".features-{fkey}.db.tmp"
+            _remove_db(tmp)
+            shutil.copyfile(cache / f"features-{first}.db", tmp)
+            masks = None
+            if cfg.mask_vehicles:
+                masks = work / "masks"
+                write_masks(layout, names, W, H, masks)
+            colmap.extract_again(tmp, image_dir, again, cfg.camera_model, camera_params(cfg, W, H), cfg.max_features,
+                                 cfg.threads, cfg.first_octave - 1, mask_dir=masks)
+            shutil.copyfile(cache / f"features-{first}.json", meta)
+            tmp.replace(fdb)
+            timing["extract_s"] = time.time() - t0
+        elif not mdb.exists() and not fdb.exists():
             t0 = time.time()
             tmp = cache / f".features-{fkey}.db.tmp"
             _remove_db(tmp)

@@ -389,3 +389,46 @@ def test_keyframes_that_do_not_hold_map_every_frame_after_matching_the_missing_p
     assert report["matched_pairs"] == len(plan)
     held = [colmap.matched_pairs(db) for db in p.layout.cache("sfm").glob("matches-*.db")]
     assert plan in held and match_plan(Config(), names, 4) in held
+
+
+def test_a_frame_with_too_few_features_is_extracted_again_from_the_image_doubled(tiny_build, tmp_path):
+    """A copy of a frame at a third of its contrast (faint texture, as grass and bare earth seen from low up) finds
+    fewer features than the sfm stage's floor (measured: 88 against the frame's 405); extracted again from the
+    octave below, it finds more (226), and the frame extracted once keeps its own."""
+    import cv2
+
+    from aatrack_build import colmap, sfm
+
+    names = schema.read_parquet(tiny_build.layout.frames, "frames").to_pydict()["image_name"]
+    img = cv2.imread(str(tiny_build.layout.images / names[0]))
+    (tmp_path / "img").mkdir()
+    cv2.imwrite(str(tmp_path / "img" / "sharp.png"), img)
+    cv2.imwrite(str(tmp_path / "img" / "faint.png"), (0.3 * img + 0.7 * img.mean()).astype(np.uint8))
+    h, w = img.shape[:2]
+    params = [0.8 * w, w / 2, h / 2]
+    db, both = tmp_path / "f.db", ["sharp.png", "faint.png"]
+    with colmap.log_to(tmp_path / "log"):
+        colmap.import_images(db, tmp_path / "img", both, "SIMPLE_PINHOLE", params)
+        colmap.extract(db, tmp_path / "img", both, "SIMPLE_PINHOLE", params, 1600, 2, 0)
+        before = colmap.feature_counts(db)
+        colmap.extract_again(db, tmp_path / "img", ["faint.png"], "SIMPLE_PINHOLE", params, 1600, 2, -1)
+        after = colmap.feature_counts(db)
+    print(f"features before {before}, after {after}")
+    assert before["faint.png"] < sfm.Config().min_frame_features < before["sharp.png"], before
+    assert after["faint.png"] > 1.3 * before["faint.png"] and after["sharp.png"] == before["sharp.png"], after
+
+
+def test_where_the_model_leaves_frames_out_the_sparse_frames_are_extracted_again_and_mapped(tiny_build, tmp_path):
+    """With the registered bar above every frame and the floor above every frame's features, the stage extracts all
+    of tiny's frames again from the image doubled (a second features database in the cache) and maps them; it keeps
+    the first model, which the second does not beat (both register all 40)."""
+    _copy(tiny_build, tmp_path)
+    lay = _sfm_with(tiny_build, tmp_path, {"keyframes_min_registered": 1.01, "min_frame_features": 10 ** 6}).layout
+    rep = json.loads((lay.sfm / "report.json").read_text())
+    fdbs = sorted((lay.dir / ".cache" / "sfm").glob("features-*.db"))
+    print(f"registered {rep['registered']}, low-texture frames {rep['low_texture_frames']}, features dbs {fdbs}")
+    assert len(fdbs) == 2 and rep["registered"] == 40 and rep["low_texture_frames"] == 0
+    from aatrack_build import colmap
+
+    a, b = (sum(colmap.feature_counts(p).values()) for p in fdbs)
+    assert a != b, (a, b)  # the second holds the doubled images' features
