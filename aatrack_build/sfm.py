@@ -361,8 +361,12 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 return whole and tilt <= cfg.max_horizon_tilt_deg
 
             def bent() -> str:
-                return (f"the model is bent ({best[0]:.1f} degrees from a level horizon)" if np.isfinite(best[0])
-                        else "no model")
+                if not np.isfinite(best[0]):
+                    return "no model"
+                if not best[4]:  # it did not register the subset's bar: that, not its tilt, is why it is mapped again
+                    n = colmap.largest(best[1])[0].num_reg_images()
+                    return f"the model registers {n} of {len(subset)} frames ({best[0]:.1f} degrees from level)"
+                return f"the model is bent ({best[0]:.1f} degrees from a level horizon)"
 
             if level(*map_with_prior(subset), None):
                 return best[1:4]
