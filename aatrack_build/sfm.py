@@ -410,14 +410,17 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 rec, others = colmap.largest(models)
                 timing["map_s"] += time.time() - t0
         registered = (rec.num_reg_images() if rec is not None else 0) + len(extra)
-        counts = colmap.feature_counts(db)
-        sparse = [n for n in names if counts[n] < cfg.min_frame_features]
-        if registered < cfg.keyframes_min_registered * len(names) and sparse:
+        sparse = []
+        if registered < cfg.keyframes_min_registered * len(names):
+            counts = colmap.feature_counts(db)
+            sparse = [n for n in names if counts[n] < cfg.min_frame_features]
+        if sparse:
             info(f"  sfm: {registered} of {len(names)} frames registered: extracting the {len(sparse)} with fewer "
                  f"than {cfg.min_frame_features} features again from the image doubled, and mapping every frame")
             plan2 = plan | match_plan(cfg, names, 1)
             db_first = db  # map_level maps ``db``
-            db, more = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan2, again=sparse)
+            db, more = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan2,
+                                             again=(db_first, sparse))
             timing["match_s"] = timing.get("match_s", 0.0) + more.get("match_s", 0.0)
             prepare(db)
             t0 = time.time()
@@ -548,15 +551,15 @@ def match_plan(cfg: Config, names: list[str], step: int) -> set[tuple[str, str]]
 
 def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: list[str], W: int, H: int,
                           work: Path, log: Path, pairs: set[tuple[str, str]], base: Path | None = None,
-                          again: list[str] | None = None) -> tuple[Path, dict]:
+                          again: tuple[Path, list[str]] | None = None) -> tuple[Path, dict]:
     """The matched database for these frames and settings, from the stage's cache when one was made before.
 
     Features are keyed by the frames' pixels, the detection boxes (they make the masks) and ``FEATURE_KEYS``; matches by the
     features' key and the matched ``pairs``, which are matched on a copy of ``base`` (a matched database of the same
     features) when given, so the pairs it holds are not matched again. A killed run resumes from the last database
-    finished: each is written under a temporary name and renamed when complete. ``again``: frames whose features
-    are extracted again from the octave below (``Config.min_frame_features``), on a copy of the features made
-    without it. Returns the database and the phases' times (``reused`` lists the phases taken from the cache)."""
+    finished: each is written under a temporary name and renamed when complete. ``again``: a matched database of
+    these frames and the frames among them whose features are extracted again from the octave below
+    (``Config.min_frame_features``), on a copy of it without its matches. Returns the database and the phases' times (``reused`` lists the phases taken from the cache)."""
     from . import colmap
 
     from . import vehicle_mask
@@ -568,9 +571,8 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
                     "boxes": vehicle_mask.boxes_digest(layout.detections) if cfg.mask_vehicles else None,
                     "code": code_version(vehicle_mask) if cfg.mask_vehicles else None,
                     **{k: c[k] for k in FEATURE_KEYS}})
-    first = None
     if again:
-        first, fkey = fkey, _digest({"features": fkey, "again": sorted(again)})
+        fkey = _digest({"features": fkey, "again": sorted(again[1])})
     mkey = _digest({"features": fkey, "pairs": sorted(pairs)})
     cache = layout.cache("sfm")
     cache.mkdir(parents=True, exist_ok=True)
@@ -578,21 +580,7 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
     meta = cache / f"features-{fkey}.json"
     timing: dict = {"reused": []}
     with colmap.log_to(log):
-        if again and not mdb.exists() and not fdb.exists():
-            t0 = time.time()
-            tmp = cache / f".features-{fkey}.db.tmp"
-            _remove_db(tmp)
-            shutil.copyfile(cache / f"features-{first}.db", tmp)
-            masks = None
-            if cfg.mask_vehicles:
-                masks = work / "masks"
-                write_masks(layout, names, W, H, masks)
-            colmap.extract_again(tmp, image_dir, again, cfg.camera_model, camera_params(cfg, W, H), cfg.max_features,
-                                 cfg.threads, cfg.first_octave - 1, mask_dir=masks)
-            shutil.copyfile(cache / f"features-{first}.json", meta)
-            tmp.replace(fdb)
-            timing["extract_s"] = time.time() - t0
-        elif not mdb.exists() and not fdb.exists():
+        if not mdb.exists() and not fdb.exists():
             t0 = time.time()
             tmp = cache / f".features-{fkey}.db.tmp"
             _remove_db(tmp)
@@ -602,11 +590,17 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
             if cfg.mask_vehicles:
                 masks = work / "masks"
                 extra["masked_fraction"] = write_masks(layout, names, W, H, masks)
-            colmap.import_images(tmp, image_dir, names, cfg.camera_model, params)
-            chunk = 25
-            for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
-                colmap.extract(tmp, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features,
-                               cfg.threads, cfg.first_octave, mask_dir=masks)
+            if again:  # the first features, their matches dropped, with these frames' replaced
+                shutil.copyfile(again[0], tmp)
+                colmap.clear_matches(tmp)
+                colmap.extract_again(tmp, image_dir, again[1], cfg.camera_model, params, cfg.max_features,
+                                     cfg.threads, cfg.first_octave - 1, mask_dir=masks)
+            else:
+                colmap.import_images(tmp, image_dir, names, cfg.camera_model, params)
+                chunk = 25
+                for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
+                    colmap.extract(tmp, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features,
+                                   cfg.threads, cfg.first_octave, mask_dir=masks)
             if colmap.image_names_in_db(tmp) != names:
                 raise StageError(f"{tmp}: images were imported out of frame order; sequential matching needs frame order")
             extra["extract_s"] = time.time() - t0

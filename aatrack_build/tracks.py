@@ -116,11 +116,12 @@ class Config:
     the eighth sweep's tune-half 6006 (a hover over a parking lot): a car driving under a canopy at 6.5 m/s was
     joined, 3 s on, to a parked car coming out from under it after 18 s hidden, and the pair read as one moving
     track. The tracks stage rerun on the builds of the first, sixth, seventh and eighth sweeps (32 variants) and
-    seq0/seq1 (``python -m bench.tracks_rules ROOT ...``), without -> with: tune half 6006 IDF1 0.829 -> 0.978 (occlusion F1 0.952 -> 0.941), 5906 IDF1 0.948
-    -> 0.946 and occlusion F1 0.922 -> 0.919 (a parked car already joined to a passer-by gains its own later
-    boxes), 6004 occlusion F1 0.936 -> 0.934; the held-out half and seq0/seq1 unchanged. Measured beside it and not
-    kept: a cost for the change of speed across the gap (3 m/s^2 as the unit), which moved no tune-half figure and
-    lowered held-out 6003 IDF1 0.866 -> 0.821 (6005 0.965 -> 0.971, seq0 0.982 -> 0.981)."""
+    seq0/seq1 (``python -m bench.tracks_rules ROOT ...``), without -> with: tune half 6006 IDF1 0.829 -> 0.978
+    (occlusion F1 0.952 -> 0.941), 5906 IDF1 0.948 -> 0.946 and occlusion F1 0.922 -> 0.919 (a parked car already
+    joined to a passer-by gains its own later boxes), 6004 occlusion F1 0.936 -> 0.934; the held-out half and
+    seq0/seq1 unchanged, and the ninth sweep's six built variants too. Measured beside it and not kept: a cost for
+    the change of speed across the gap (3 m/s^2 as the unit), which moved no tune-half figure and lowered held-out
+    6003 IDF1 0.866 -> 0.821 (6005 0.965 -> 0.971, seq0 0.982 -> 0.981)."""
     link_max_gap_s: float = 1.0
     """Frame-to-frame linking bridges missing detections for at most this long (5 frames at 5 fps); longer gaps are
     left to stitching, which checks that the object could have been hidden."""
