@@ -156,11 +156,22 @@ class Config:
     border_px: float = 2.0
     """A box edge this close to the image border is cut by it (the box covers the visible part only)."""
     unclip_max_frames: int = 1000
-    """A cut box is completed from the track's nearest box clear of the border within this many frames. The moving
-    rule is the one user: the parked cars it must reject keep their apparent size for as long as a hover lasts
-    (the parked drift with 10 frames and unbounded: ``python -m bench.tracks_rules``). The path and the occlusion
-    evidence keep the plain cast: completing a turning car's box from a frame far off moved the tune half's 5104
-    cuboids off its trees (occlusion F1 0.908 -> 0.856, measured once with code not kept)."""
+    """A cut box is completed from the track's nearest box clear of the border within this many frames: the parked
+    cars the moving rule must reject keep their apparent size for as long as a hover lasts (the parked drift with
+    10 frames and unbounded: ``python -m bench.tracks_rules``)."""
+    path_whole_boxes: bool = True
+    """The ground path (and with it the cuboid the occlusion evidence ray-casts) is smoothed from the completed
+    boxes' casts as the moving rule's is, not from the cut boxes'. A bus half below the image's edge of a hover
+    (sweep_6100, tune half) was cast 2.4-4.3 m short of where it was and turned 9-11 degrees, so its cuboid reached
+    under a tree the bus was clear of: 36 rows flagged at 31-71 % hidden where the truth had 7-10 %. The tracks stage
+    rerun on the first, sixth to ninth sweeps' builds and seq0/seq1, plain -> completed casts, pooled occlusion F1
+    (each half's rows together): tune half (even seeds) 0.884 -> 0.892, held-out half (odd) 0.904 -> 0.908,
+    seq0/seq1 0.896 -> 0.903; 6100 0.634 -> 0.925 and 5002 0.913 -> 0.957, against 6006 0.941 -> 0.909 and 6004
+    0.934 -> 0.924 on the tune half; held out, 6107 0.615 -> 0.889, 6007 0.872 -> 0.897, against 5907 0.879 ->
+    0.852, 5005 0.903 -> 0.885 and 5903 0.923 -> 0.906; IDF1 moved on 5004 only (0.975 -> 0.971). Completed only
+    from boxes within 5 s (the apparent size of a turning car changes; 1 and 2 s the same), 6100 stayed at 0.634:
+    its bus is cut for 7 s. (An earlier version of the completion, measured once on sweep_5104 whose build is gone,
+    moved a turning car's cuboids off its trees: 0.908 -> 0.856.)"""
     min_detections: int = 5
     """Tracks with fewer detections are dropped: a piece of a few boxes is as often a fragment of a car that has
     its own track (IDF1) or a look-alike's glimpse (moving precision) as a car seen only that long, and the truth
@@ -723,7 +734,9 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     groups = [ids for ids in groups if len(ids) >= cfg.min_detections]
     frs = [np.array([det["frame"][i] for i in ids]) for ids in groups]
     # smooth ground path (robust against boxes cut by occluders)
-    smooth = [np.column_stack([_moving_median(fr, xy[ids][:, k], 2) for k in range(2)]) for fr, ids in zip(frs, groups)]
+    xy_path = xy_whole if cfg.path_whole_boxes else xy
+    smooth = [np.column_stack([_moving_median(fr, xy_path[ids][:, k], 2) for k in range(2)])
+              for fr, ids in zip(frs, groups)]
     motion = [ground_motion(fr, xy_whole[ids], m.sample_rate_hz, cfg) for fr, ids in zip(frs, groups)]
     moved = [moves(fr, extent, sp, m.sample_rate_hz, cfg) for fr, (extent, sp) in zip(frs, motion)]
     passers = [(frs[k], smooth[k]) for k in range(len(groups)) if moved[k]]

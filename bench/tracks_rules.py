@@ -43,6 +43,7 @@ RULES = {  # rule -> the parameters that switch it off
     "moving when fast for 2 s in all": {"moving_min_time_s": float("inf")},
     "stitching allows the joined boxes' positions 1 m of error": {"stitch_position_error_m": 0.0},
     "a car standing in one place is stitched across any gap": {"stitch_standing_any_gap": False},
+    "the path (and the occlusion cuboid) from the completed border-cut boxes": {"path_whole_boxes": False},
 }
 ALTERNATIVES = {  # settings tried in place of a default and not kept
     "occluded from 8 % hidden (default 10 %, the truth's line)": {"depth_min_fraction": 0.08},

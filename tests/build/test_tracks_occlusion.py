@@ -56,3 +56,33 @@ def test_a_box_cut_by_the_occluder_moves_the_car_back_behind_it(cams):
     naive = _frac(cams, True, (1.1, 0.0))
     assert 0.15 < naive < 0.35
     assert 0.4 < _frac(cams, True, (1.1, 0.0), det_box=box) < 0.6
+
+
+def test_a_bus_cut_by_the_image_edge_is_placed_from_its_whole_box_not_under_the_structure_beyond_it():
+    # A bus drives down the image and out across its bottom edge; structure begins half a metre beyond its front
+    # end. The cut box's centre lies inside the visible part, so a cuboid placed there reaches under the structure;
+    # completed from the bus's last whole box (the stage's path, ``path_whole_boxes``) it stays clear.
+    cfg = tracks.Config()
+    assert cfg.path_whole_boxes
+    bus, yaw, n = (11.0, 2.5, 3.1), -np.pi / 2, 12
+    cams = tracks.Cameras({"registered": [True] * n, "qvec": [[0.0, 1.0, 0.0, 0.0]] * n, "tvec": [[0.0, 0.0, 50.0]] * n,
+                           "fx": [500.0] * n, "fy": [500.0] * n, "cx": [W / 2] * n, "cy": [H / 2] * n})
+    centres = np.array([[0.0, -14.0 - f] for f in range(n)])
+    det = {k: [] for k in ("frame", "x", "y", "w", "h")}
+    for f, c in enumerate(centres):
+        b, _ = cams.box_of(f, c, yaw, bus)
+        x0, y0, x1, y1 = max(b[0], 0), max(b[1], 0), min(b[0] + b[2], W), min(b[1] + b[3], H)
+        for k, v in zip(("frame", "x", "y", "w", "h"), (f, x0, y0, x1 - x0, y1 - y0)):
+            det[k].append(v)
+    det["class_id"] = [6] * n
+    last = n - 1
+    assert det["y"][last] + det["h"][last] >= H - cfg.border_px and det["y"][0] + det["h"][0] < H - 10
+    uv = np.column_stack([np.array(det["x"]) + np.array(det["w"]) / 2, np.array(det["y"]) + np.array(det["h"]) / 2])
+    det["_xy"] = np.vstack([cams.to_ground(f, uv[f:f + 1], tracks.centre_height(6, cfg)) for f in range(n)])
+    whole = tracks.unclipped_positions([list(range(n))], det, cams, cfg, W, H)
+    front_v = cams.box_of(last, centres[last], yaw, bus)[0][1]  # the front end's image row
+    depth = _Depth(False)
+    depth._g["structure"][: int(front_v - 5) // S, :] = True  # from half a metre beyond the front end
+    hidden = [tracks.occluded_fraction(depth, cams, last, xy, yaw, bus, cfg) for xy in (det["_xy"][last], whole[last])]
+    assert np.linalg.norm(det["_xy"][last] - centres[last]) > 1.0 > np.linalg.norm(whole[last] - centres[last])
+    assert hidden[0] > cfg.depth_min_fraction > hidden[1]
