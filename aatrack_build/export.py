@@ -61,7 +61,7 @@ class _Objects:
             box[pos] = np.column_stack([np.asarray(t[c])[idx] for c in "xywh"])
             has = np.zeros(len(span), bool)
             has[pos] = True
-            occ = np.ones(len(span), bool)
+            occ = np.zeros(len(span), bool)  # flagged rows; a frame with no row (its box outside the image) is absent
             occ[pos] = np.asarray(t["occluded"])[idx]
             vis = np.zeros(len(span))
             vis[pos] = np.asarray(t["visible_fraction"], float)[idx]
