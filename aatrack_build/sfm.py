@@ -421,7 +421,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
             db_first = db  # map_level maps ``db``
             db, more = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan2,
                                              again=(db_first, sparse))
-            timing["match_s"] = timing.get("match_s", 0.0) + more.get("match_s", 0.0)
+            for k in ("extract_s", "match_s"):
+                timing[k] = timing.get(k, 0.0) + more.get(k, 0.0)
             prepare(db)
             t0 = time.time()
             found = map_level(names)

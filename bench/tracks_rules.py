@@ -5,10 +5,10 @@ The tracks stage runs into a scratch folder on every built sweep variant under e
 once with the defaults, once with each rule of ``RULES`` switched off and once with each setting of
 ``ALTERNATIVES`` in place of its default. Each run is scored against the generator's truth (``quality.tracks``).
 Writes ``bench/out/tracks_rules.{json,md}``: median and worst of IDF1, moving precision and recall and occlusion
-F1 for the tune half (even seeds of the first two sweeps), the held-out half (their odd seeds) and the third
-sweep, and how many variants miss each bar; and the extent the moving rule measures for the pure parked tracks,
-with the boxes cut by the image border as they are and completed. A rule is kept when it pays on the tune half;
-the other two columns show whether that holds.
+F1 for the tune half (the even seeds of every sweep given) and the held-out half (the odd seeds), how many variants
+miss each bar, and each half's occlusion F1 with its rows counted together (pooled); and the extent the moving rule
+measures for the pure parked tracks, with the boxes cut by the image border as they are and completed. A rule is
+kept when it pays on the tune half; the held-out column shows whether that holds.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from .depth_oracle import _Scratch
 OUT = Path(__file__).resolve().parent / "out"
 ROOTS = ("build", "build/fresh", "build/third")
 KEYS = {"idf1": 0.95, "moving_precision": 0.95, "moving_recall": 0.95, "occlusion_f1": 0.90}
+POOLED = ("occlusion_true_rows", "occlusion_false_flags", "occlusion_recall")  # a part's rows counted together
 RULES = {  # rule -> the parameters that switch it off
     "border-cut boxes completed for the moving rule": {"unclip_max_frames": 0},
     "moving extent 2 m (3 m before the completed boxes)": {"moving_min_extent_m": 3.0},
@@ -60,8 +61,8 @@ ALTERNATIVES = {  # settings tried in place of a default and not kept
 }
 
 
-def part(seed: int, first_roots: bool) -> str:
-    return ("tune" if seed % 2 == 0 else "held-out") if first_roots else "third"
+def part(seed: int) -> str:
+    return "tune" if seed % 2 == 0 else "held-out"
 
 
 def score(cfg: tracks.Config, variants: list[tuple[Path, Path]], tmp: Path) -> dict[str, dict]:
@@ -74,7 +75,7 @@ def score(cfg: tracks.Config, variants: list[tuple[Path, Path]], tmp: Path) -> d
         with contextlib.redirect_stderr(io.StringIO()):
             tracks.run(cfg, lay, m)
         q = quality.tracks(lay)
-        out[man.stem] = {k: q[k] for k in KEYS}
+        out[man.stem] = {k: q[k] for k in (*KEYS, *POOLED)}
     return out
 
 
@@ -109,23 +110,29 @@ def parked_drift(root: Path, man: Path) -> dict[str, list[float]]:
 
 def summary(per: dict[str, dict], parts: dict[str, str]) -> dict:
     res = {}
-    for p in ("tune", "held-out", "third"):
+    for p in ("tune", "held-out"):
         for k, bar in KEYS.items():
             v = [r[k] for s, r in per.items() if parts[s] == p and r[k] is not None]
             if v:
                 res.setdefault(p, {})[k] = {"median": float(np.median(v)), "worst": float(min(v)),
                                              "misses": int(sum(x < bar for x in v)), "n": len(v)}
+        rows = [r for s, r in per.items() if parts[s] == p]
+        tp = sum(round(r["occlusion_recall"] * r["occlusion_true_rows"]) for r in rows)
+        fn = sum(r["occlusion_true_rows"] for r in rows) - tp
+        fp = sum(r["occlusion_false_flags"] for r in rows)
+        if rows:
+            res.setdefault(p, {})["pooled_occlusion_f1"] = 2 * tp / max(2 * tp + fp + fn, 1)
     return res
 
 
 def main(roots: list[str]) -> None:
     roots = roots or [r for r in ROOTS if (Path(r) / "sweep" / "manifests").exists()]
     variants, parts = [], {}
-    for i, r in enumerate(roots):
+    for r in roots:
         for man in sorted((Path(r) / "sweep" / "manifests").glob("*.toml")):
             if (Path(r) / man.stem / "tracks.parquet").exists():
                 variants.append((Path(r), man))
-                parts[man.stem] = part(int(man.stem.split("_")[-1]), i < 2)
+                parts[man.stem] = part(int(man.stem.split("_")[-1]))
     if not variants:
         sys.exit("no built sweep variant: run `aatrack sweep 8` first")
     rows = {}
@@ -135,21 +142,21 @@ def main(roots: list[str]) -> None:
             per = score(cfg, variants, Path(tmp))
             rows[name] = {"switched": off, "per_variant": per, "summary": summary(per, parts)}
             print(f"{name}: done", flush=True)
-    drift = {p: {name: [] for name in DRIFT} for p in ("tune", "held-out", "third")}
+    drift = {p: {name: [] for name in DRIFT} for p in ("tune", "held-out")}
     for root, man in variants:
         for name, ext in parked_drift(root, man).items():
             drift[parts[man.stem]][name] += ext
     OUT.mkdir(parents=True, exist_ok=True)
     atomic_write_text(OUT / "tracks_rules.json", json.dumps({"runs": rows, "parked_drift_m": drift}, indent=1))
-    lines = ["Median / worst (misses of the bar) per part: tune = even seeds of the first two sweeps, held-out = their "
-             "odd seeds, third = the third sweep.", "",
-             "| run | part | " + " | ".join(KEYS) + " |", "|---|---|" + "---|" * len(KEYS)]
+    lines = ["Median / worst (misses of the bar) per part: tune = the even seeds of every sweep given, held-out = the "
+             "odd seeds; pooled occlusion F1 counts a part's rows together.", "",
+             "| run | part | " + " | ".join(KEYS) + " | pooled occlusion F1 |", "|---|---|" + "---|" * (len(KEYS) + 1)]
     for name, row in rows.items():
         label = name if name == "defaults" else (f"instead: {name}" if name in ALTERNATIVES else f"without: {name}")
         for p, fig in row["summary"].items():
             lines.append(f"| {label} | {p} | " + " | ".join(
                 f"{fig[k]['median']:.3f} / {fig[k]['worst']:.3f} ({fig[k]['misses']} of {fig[k]['n']})"
-                if k in fig else "—" for k in KEYS) + " |")
+                if k in fig else "—" for k in KEYS) + f" | {fig['pooled_occlusion_f1']:.3f} |")
     lines += ["", "The moving rule's extent (m) of the pure parked tracks (one parked object each, at least 5 detections): "
               "median / 99th percentile / largest.", "", "| boxes cut by the border | part | tracks | extent m |",
               "|---|---|---|---|"]

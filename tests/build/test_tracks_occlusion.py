@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from aatrack_build import tracks
+from tests.build.test_ground_and_motion import _nadir_cams
 
 W, H, S = 960, 540, 2
 DIMS = (4.4, 1.8, 1.45)
@@ -65,8 +66,7 @@ def test_a_bus_cut_by_the_image_edge_is_placed_from_its_whole_box_not_under_the_
     cfg = tracks.Config()
     assert cfg.path_whole_boxes
     bus, yaw, n = (11.0, 2.5, 3.1), -np.pi / 2, 12
-    cams = tracks.Cameras({"registered": [True] * n, "qvec": [[0.0, 1.0, 0.0, 0.0]] * n, "tvec": [[0.0, 0.0, 50.0]] * n,
-                           "fx": [500.0] * n, "fy": [500.0] * n, "cx": [W / 2] * n, "cy": [H / 2] * n})
+    cams = _nadir_cams(n, 0.0, W, H)  # a hover 50 m up
     centres = np.array([[0.0, -14.0 - f] for f in range(n)])
     det = {k: [] for k in ("frame", "x", "y", "w", "h")}
     for f, c in enumerate(centres):
