@@ -262,27 +262,48 @@ def identity_metrics(tr: dict, det: dict, det_oid: list, gt_index: dict) -> dict
     return {"idf1": float(idf1), "hota": float(np.mean(hota))}
 
 
+def _pieces(t: np.ndarray, link_s: float, stitch_s: float, min_det: int) -> str:
+    """How an object's detection times (seconds) break up: the pieces that linking could make (gaps up to
+    ``link_s``), the longest, and the longest time unseen between pieces against what stitching bridges."""
+    gaps = np.diff(t)
+    cuts = np.flatnonzero(gaps > link_s + 1e-6)
+    sizes = np.diff(np.r_[0, cuts + 1, len(t)])
+    if len(sizes) == 1:
+        return f"one piece of {sizes[0]} boxes (tracks keep {min_det} or more), dropped or too still"
+    unseen = float(gaps[cuts].max())
+    return (f"{len(sizes)} pieces, the longest {sizes.max()} boxes (tracks keep {min_det} or more), unseen for up "
+            f"to {unseen:.1f} s between them (stitching bridges {stitch_s:g} s)")
+
+
 def _why(layout: Layout, truth_moving, major, M, r, c, det_oid, of, tr) -> dict:
     """Where the tracks' figures lose against the truth, per cause (the sweep report's "why" for a miss).
 
     Moving recall: each missed object with its detections and how far it truly moved while detected, and whether
-    its detections are in no kept track (dropped: too short, or too still for the moving rule) or in a track whose
-    majority is another object. IDF1: the moving objects' detected boxes in no kept track, and those in a kept
-    track matched to another identity (merges and switches)."""
+    its detections are in no kept track (dropped: too short, or too still for the moving rule; how its detections
+    break into pieces, ``_pieces``) or in a track whose majority is another object. IDF1: the moving objects'
+    detected boxes in no kept track, and those in a kept track matched to another identity (merges and
+    switches)."""
     from .tracks import Config as TracksConfig
 
-    rule_m = TracksConfig().moving_min_extent_m  # the build's own value when its effective config says it
+    tc = TracksConfig()
+    built = {}  # the build's own values where its effective config states them
     if layout.effective_config.exists():
         built = json.loads(layout.effective_config.read_text()).get("stages", {}).get("tracks", {})
-        rule_m = float(built.get("moving_min_extent_m", rule_m))
+    rule_m = float(built.get("moving_min_extent_m", tc.moving_min_extent_m))
+    min_det = int(built.get("min_detections", tc.min_detections))
+    link_s = float(built.get("link_max_gap_s", tc.link_max_gap_s))
+    stitch_s = float(built.get("stitch_max_s", tc.stitch_max_s))
+    time_s = np.asarray(schema.read_parquet(layout.frames, "frames").column("time_s").to_numpy(), float)
     where: dict[int, set] = {}
     for t, src, d in zip(tr["track_id"], tr["source"], tr["det_id"]):
         if src == "detected" and det_oid[d] is not None:
             where.setdefault(det_oid[d], set()).add(t)
     pos: dict[int, list] = {}
-    for o, d, g in zip(of["oid"], of["detected"], of["ground_xy"]):
+    seen: dict[int, list] = {}
+    for o, f, d, g in zip(of["oid"], of["frame"], of["detected"], of["ground_xy"]):
         if d and o in truth_moving:
             pos.setdefault(o, []).append(g)
+            seen.setdefault(o, []).append(time_s[f])
     recalled = set(major.values())
     missed = []
     for o in sorted(truth_moving - recalled):
@@ -294,7 +315,8 @@ def _why(layout: Layout, truth_moving, major, M, r, c, det_oid, of, tr) -> dict:
         elif moved < rule_m:
             reason = f"moved {moved:.1f} m while detected, under the moving rule's {rule_m:g} m"
         else:
-            reason = "its detections are in no kept track (fragments too short or too still)"
+            pieces = _pieces(np.sort(seen.get(o, [])), link_s, stitch_s, min_det)
+            reason = f"its detections are in no kept track: {pieces}"
         missed.append({"oid": int(o), "detections": n, "moved_m": round(moved, 2), "reason": reason})
     total = sum(1 for x in det_oid if x in truth_moving)
     in_tracks = int(M.sum())

@@ -161,3 +161,14 @@ def test_depth_coverage_counts_the_cells_that_see_the_ground_within_range():
     down = np.array([x, [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
     assert ground_cells(pose(down, [5.0, -3.0, 50.0]), 0, (90, 160), 4, 400.0).all()
     assert not ground_cells(pose(down, [5.0, -3.0, 500.0]), 0, (90, 160), 4, 400.0).any()  # all beyond the range
+
+
+def test_the_why_of_a_fragmented_object_counts_its_pieces_and_the_time_between():
+    """An object seen in two runs of boxes 4.6 s apart: linking bridges 1 s, stitching 6 s, a track keeps 5 boxes."""
+    from aatrack_build.quality import _pieces
+
+    t = np.array([0.0, 0.2, 0.4, 5.0, 5.2])
+    assert _pieces(t, 1.0, 6.0, 5) == ("2 pieces, the longest 3 boxes (tracks keep 5 or more), unseen for up to "
+                                       "4.6 s between them (stitching bridges 6 s)")
+    assert _pieces(t[:3], 1.0, 6.0, 5).startswith("one piece of 3 boxes")
+    assert _pieces(np.array([0.0, 1.0, 2.0]), 1.0, 6.0, 5).startswith("one piece of 3 boxes")  # 1 s is bridged
