@@ -293,9 +293,10 @@ def refine_structure(image: np.ndarray, struct: np.ndarray, depth: np.ndarray, b
 class StereoStructure:
     """Structure seen by two-view stereo, fused over the sequence into voxels.
 
-    Each used frame is matched with a registered neighbour (``stereo.partner``); its pixels in front of the ground
-    by more than the pair's depth uncertainty and higher than ``min_height_m`` above it (vehicles' boxes left out)
-    become world points. A voxel is structure when points of at least ``stereo_min_frames`` frames fall in it: a
+    Each used frame is matched with a registered neighbour (``stereo.partner``), the pair calibrated on the ground
+    it sees (``stereo.ground_offset``, ``common_ground_ratio``); its pixels in front of the ground by more than the
+    pair's depth uncertainty and higher than ``min_height_m`` above it (vehicles' boxes left out) become world
+    points. A voxel is structure when points of at least ``stereo_min_frames`` frames fall in it: a
     false match repeats rarely across pairs of other geometry, a canopy does. Frames without a partner (a hover
     that barely moves) still get the structure the others saw."""
 
@@ -307,6 +308,7 @@ class StereoStructure:
         self.ground = ground
         self.max_height_m = max_height_m
         self.p = stereo.StereoParams()
+        self.ground_ratio = 1.0  # what every pair reads of the ground alike (``common_ground_ratio``)
         self.K = K
         self.names = frames["image_name"]
         self.images = mf.input_paths(m, layout)[1]
@@ -339,7 +341,7 @@ class StereoStructure:
         if j is None:
             return nan, nan, np.zeros(len(self.uv), bool)
         z, sig = stereo.depth_at(self._image(i), self._image(j), self.K, self.R[i], self.t[i], self.R[j], self.t[j],
-                                 self.uv, self.p)
+                                 self.uv, self.p, z_ground=zg, ground_ratio=self.ground_ratio)
         X = (self.rays * z[:, None] - self.t[i]) @ self.R[i]
         with np.errstate(invalid="ignore"):
             h = self.ground.above(np.where(np.isfinite(X), X, 0.0))
@@ -352,6 +354,34 @@ class StereoStructure:
             keep = cv2.erode(keep.reshape(self.grid).astype(np.uint8), np.ones((k, k), np.uint8)).ravel().astype(bool)
         return z, sig, keep
 
+    def common_ground_ratio(self, sample: list[int]) -> float:
+        """What the pairs of frames ``sample`` read of the ground alike (the median of their measured over
+        expected ground disparities, ``stereo.ground_ratio``): the built ground's error, which every pair sees,
+        where each pair's own deviation from it is its poses'. Calibrating every pair on the built ground outright
+        was measured first (the depth and tracks stages rerun on 27 builds of the first and sixth to tenth sweeps
+        and seq0/seq1): occlusion F1 on the tune half (even seeds) 6000 0.566 -> 0.932 and 6200 0.879 -> 0.910,
+        but 5804 0.837 -> 0.754 (its poses err 0.03 degrees, its field about 1 %: correct stereo was moved onto
+        the wrong ground along each pair's rays, and the pairs' points no longer met in the voxels), seq0 0.906 ->
+        0.900 and held-out 6101 0.891 -> 0.868. With the common part kept, the pooled occlusion F1 of the tune half
+        went 0.892 -> 0.904, 6000 0.566 -> 0.861 (structure marked 65.9 -> 86.9 %, ground marked as structure
+        14.39 -> 0.25 %), 6200 0.879 -> 0.906, against 6202 0.762 -> 0.667 (three more false flags) and 5804 0.837
+        -> 0.809; the held-out half's 0.910 -> 0.910 (5807 0.848 -> 0.862, 6101 0.891 -> 0.870); seq0 0.906 ->
+        0.905, seq1 0.898 -> 0.895 (``docs/measurements.md``, "Stereo pairs calibrated on their ground")."""
+        from . import stereo
+
+        q = []
+        for i in sample:
+            zg = ground_depth(self.K, self.R[i], self.t[i], self.uv, self.ground)
+            rng = float(np.nanmedian(np.where(zg > 0, zg, np.nan)))
+            j = stereo.partner(i, self.C, self.axes, self.reg, rng, self.p)
+            if j is None:
+                continue
+            q.append(stereo.ground_ratio(self._image(i), self._image(j), self.K, self.R[i], self.t[i], self.R[j],
+                                         self.t[j], self.uv, self.p, zg))
+        q = np.array(q, float)
+        q = q[np.isfinite(q)]
+        return float(np.median(q)) if len(q) else 1.0
+
     def voxel_mesh(self) -> tuple[np.ndarray, np.ndarray, int]:
         """Cubes of the voxels that stereo sees solid: points of at least ``stereo_min_frames`` frames fall in
         them, and no more frames see through them (their stereo depth lies beyond the voxel) than see them. The
@@ -362,6 +392,7 @@ class StereoStructure:
         empty = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 0)
         frames = [i for i in range(len(self.names)) if self.reg[i]]
         use = frames[:: max(1, int(np.ceil(len(frames) / self.cfg.stereo_max_frames)))]
+        self.ground_ratio = self.common_ground_ratio(use[:: max(1, len(use) // 20)])  # about 20 pairs
         Z, SIG, pts, who = {}, {}, [], []
         with ThreadPoolExecutor(max(1, self.cfg.threads)) as pool:
             pairs = list(progress(pool.map(self.stereo, use), "stereo structure", total=len(use)))

@@ -43,6 +43,11 @@ class StereoParams:
     throwaway harness that reruns the depth and tracks stages on the builds): occlusion F1 of 5002 / 5004 / 5006
     read 0.894 / 0.975 / 0.942 at 3, 0.894 / 0.981 / 0.934 at 5, 0.894 / 0.969 / 0.938 at 8; structure marked on
     5004, the worst, 80.5 / 81.9 / 84.6 %; SGBM's time on 5004, 0.09 / 0.32 / 0.55 s a pair (0.15 s before)."""
+    calibration_window: float = 0.12
+    """A pair's ground is searched within this fraction of its disparity from where the poses and the built ground
+    put it (``ground_offset``): on the generated sweeps' pairs it lay 1-9 % off (sweep_6202's hover pair 4-9 %,
+    from its poses; 5804's pairs 1-3 %, from its ground); a disparity 12 % above the ground's is a surface 11 %
+    nearer, 3.2 m up under a camera 30 m above the ground, which the window leaves out."""
     max_area: float = 6.0
     """The rectified image holds at most this many times the working image's pixels (SGBM's time and memory grow
     with it); the focal length shrinks past it. On the first sweep and seq0/seq1 the median pair needs 2-5.6 and
@@ -116,9 +121,9 @@ def _rectifier(K: np.ndarray, Ri: np.ndarray, Ci: np.ndarray, Cj: np.ndarray, si
     return Rr, Kr, Hi, out, B
 
 
-def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj, uv: np.ndarray,
-             p: StereoParams) -> tuple[np.ndarray, np.ndarray]:
-    """z-depth (camera i) and its sigma at pixels uv of frame i from the pair (i, j); NaN where no match.
+def _match(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj, uv: np.ndarray, p: StereoParams):
+    """SGBM disparities of the pair (i, j) at pixels uv of frame i (NaN where no match), with where the pixels lie
+    in the rectified image and the rectification (focal length, baseline, rotation); None without one.
 
     A match counts only where both SGBM blocks lie on their own image's pixels: past an image's edge the
     rectified image is the warp's black fill, and SGBM returns a disparity there all the same. On sweep seed 5004
@@ -133,10 +138,9 @@ def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj
     gi = cv2.resize(cv2.cvtColor(img_i, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_AREA)
     gj = cv2.resize(cv2.cvtColor(img_j, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_AREA)
     Ci, Cj = -Ri.T @ ti, -Rj.T @ tj
-    nan = np.full(len(uv), np.nan, np.float32)
     rect = _rectifier(Ks, Ri, Ci, Cj, size, p.max_stretch, p.max_area * size[0] * size[1])
     if rect is None:
-        return nan, nan
+        return None
     Rr, Kr, Hi, out, B = rect
     Hj = Kr @ Rr @ Rj.T @ np.linalg.inv(Ks)
     r1 = cv2.warpPerspective(gi, Hi, out, flags=cv2.INTER_LINEAR)
@@ -165,6 +169,25 @@ def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj
     row, u2 = vr[k].astype(int), np.round(ur[k] - d[k]).astype(int)
     own = own1[row, ur[k].astype(int)] & (u2 >= 0) & own2[row, np.maximum(u2, 0)]
     d[k[~own]] = np.nan
+    return {"d": d, "ur": ur, "vr": vr, "Kr": Kr, "B": B, "Rr": Rr, "Ci": Ci}
+
+
+def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj, uv: np.ndarray,
+             p: StereoParams, z_ground: np.ndarray | None = None,
+             ground_ratio: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """z-depth (camera i) and its sigma at pixels uv of frame i from the pair (i, j); NaN where no match
+    (``_match``).
+
+    With ``z_ground`` (the ground's z-depth in camera i per pixel) the pair is calibrated on the ground it sees
+    (``ground_offset``), less the error every pair of the sequence shares, ``ground_ratio`` (``ground_ratio``)."""
+    nan = np.full(len(uv), np.nan, np.float32)
+    m = _match(img_i, img_j, K, Ri, ti, Rj, tj, uv, p)
+    if m is None:
+        return nan, nan
+    d, ur, vr, Kr, B, Rr, Ci = m["d"], m["ur"], m["vr"], m["Kr"], m["B"], m["Rr"], m["Ci"]
+    f = float(Kr[0, 0])
+    if z_ground is not None:
+        d = (d - ground_offset(m, uv, z_ground, K, Ri, ti, p)[0]) * ground_ratio
     with np.errstate(divide="ignore", invalid="ignore"):
         Zr = f * B / d
         Xr = np.column_stack([(ur - Kr[0, 2]) / f * Zr, (vr - Kr[1, 2]) / f * Zr, Zr])
@@ -172,3 +195,59 @@ def depth_at(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj
         z = Xw @ Ri[2] + ti[2]
         sigma = Zr ** 2 * p.disparity_sigma_px / (f * B) * (z / Zr)
     return z, sigma
+
+
+def ground_ratio(img_i: np.ndarray, img_j: np.ndarray, K: np.ndarray, Ri, ti, Rj, tj, uv: np.ndarray,
+                 p: StereoParams, z_ground: np.ndarray) -> float:
+    """The pair's measured disparity of its ground over the disparity its poses give that ground (the peak of
+    ``ground_offset``); NaN without a rectification or ground enough."""
+    m = _match(img_i, img_j, K, Ri, ti, Rj, tj, uv, p)
+    return float("nan") if m is None else ground_offset(m, uv, z_ground, K, Ri, ti, p)[1]
+
+
+def ground_offset(m: dict, uv: np.ndarray, z_ground: np.ndarray, K: np.ndarray, Ri, ti,
+                  p: StereoParams) -> tuple[np.ndarray, float]:
+    """The pair's disparity error, measured on its ground (``m``, a ``_match``): an affine function of the
+    rectified pixel fitted to the measured disparities less the ground's, robustly (most pixels see the ground;
+    structure, nearer, is the outliers), and the ratio of measured to ground disparity it gives in the middle.
+
+    Two poses a short baseline apart carry an error of a few hundredths of a degree in their relative rotation,
+    and over a baseline of a metre that is pixels of disparity: a generated hover's pair (sweep_6202,
+    frames 85 and 53, 0.96 m apart at 31 m) read its whole ground 4-9 % near, and a strip of road 3-4 m "high"
+    became structure in every frame. An error of rotation adds a disparity that is constant (about the rectified
+    camera's y axis) or linear in the row (about its z axis), and one of the baseline's length scales it, so the
+    affine function takes out what the poses put in; what stands above the ground stays above it.
+
+    What every pair of a sequence reads alike is not the poses' error but the built ground's (a field a metre
+    off, a scale): ``depth_at`` puts that part back (``ground_ratio``), so correct poses keep their points where
+    they are and the pairs' points still meet in the voxels."""
+    from scipy.optimize import least_squares
+
+    d, ur, vr, Ci, Rr = m["d"], m["ur"], m["vr"], m["Ci"], m["Rr"]
+    fB = float(m["Kr"][0, 0]) * m["B"]
+    rays = np.column_stack([(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(len(uv))])
+    with np.errstate(invalid="ignore"):
+        zr = ((rays * z_ground[:, None] - ti) @ Ri - Ci) @ Rr[2]  # the ground's depth in the rectified camera
+        dg = fB / zr
+    ok = np.isfinite(d) & np.isfinite(dg) & (zr > 0)
+    out = np.zeros(len(d))
+    if ok.sum() < 50:
+        return out, np.nan
+    u0, v0 = float(np.median(ur[ok])), float(np.median(vr[ok]))
+
+    def design(sel):  # thousands of pixels from the middle: a well-scaled fit
+        return np.column_stack([np.ones(sel.sum()), (ur[sel] - u0) / 1000.0, (vr[sel] - v0) / 1000.0])
+
+    r = d[ok] - dg[ok]
+    # start from the ground's peak: the commonest ratio of measured to ground disparity within the window (where
+    # structure covers half a frame, its disparities outnumber the ground's, and the median lies among them)
+    q = d[ok] / dg[ok]
+    w = p.calibration_window
+    hist, edges = np.histogram(q, bins=np.linspace(1 - w, 1 + w, int(round(2 * w / 0.005)) + 1))
+    hist = np.convolve(hist, np.ones(3), "same")
+    q0 = 0.5 * (edges[np.argmax(hist)] + edges[np.argmax(hist) + 1])
+    x0 = np.array([(q0 - 1) * float(np.median(dg[ok])), 0.0, 0.0])
+    A = design(ok)
+    fit = least_squares(lambda x: A @ x - r, x0, loss="cauchy", f_scale=p.disparity_sigma_px)
+    out[np.isfinite(ur) & np.isfinite(vr)] = design(np.isfinite(ur) & np.isfinite(vr)) @ fit.x
+    return out, 1 + fit.x[0] / float(np.median(dg[ok]))

@@ -167,3 +167,38 @@ def test_stereo_finds_no_depth_where_the_partner_never_saw_the_ground():
     ok = seen_by_j & np.isfinite(z)
     assert ok.sum() > 0.5 * seen_by_j.sum()
     assert np.median(np.abs(z[ok] - z_true[ok]) / z_true[ok]) < 0.01
+
+
+def test_a_pair_whose_poses_disagree_is_calibrated_on_its_ground():
+    """A hover's pair a metre apart at 31 m: a rotation error of 0.1 degrees in the partner's pose makes the whole
+    ground read 2-6 % off (near or far with the axis), as sweep_6202's pair (85, 53) read it 4-9 % near. Given
+    the ground's depth, the pair's disparity error is fitted on the ground and taken out: measured, 0.06 % off
+    at most, and no worse than the exact poses read it."""
+    import cv2
+    from scipy.spatial.transform import Rotation
+
+    W, H = 640, 360
+    K = intrinsics_matrix(420.0, 420.0, W / 2, H / 2)
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.integers(0, 255, (1600, 1600)).astype(np.uint8), (0, 0), 1.5)
+    Ri, Rj = rotation(0.0, np.deg2rad(85)), rotation(0.01, np.deg2rad(85))
+    Ci, Cj = np.array([0.0, 0.0, 31.0]), np.array([0.3, 0.9, 31.0])
+    img_i, Xi = _ground_view(K, Ri, Ci, W, H, texture, 0.05)
+    img_j, _ = _ground_view(K, Rj, Cj, W, H, texture, 0.05)
+    u, v = np.meshgrid(np.arange(4, W, 8) + 0.5, np.arange(4, H, 8) + 0.5)
+    uv = np.column_stack([u.ravel(), v.ravel()])
+    G = np.column_stack([Xi[uv[:, 1].astype(int), uv[:, 0].astype(int)], np.zeros(len(uv))])
+    z_ground = (G - Ci) @ Ri[2]
+    p = stereo.StereoParams()
+    exact, _ = stereo.depth_at(img_i, img_j, K, Ri, -Ri @ Ci, Rj, -Rj @ Cj, uv, p, z_ground=z_ground)
+    for axis, sign in (([1.0, 0, 0], -1), ([0, 1.0, 0], 1)):  # the ground read near, then far
+        Re = Rotation.from_rotvec(np.deg2rad(0.1) * np.array(axis)).as_matrix() @ Rj
+        raw, _ = stereo.depth_at(img_i, img_j, K, Ri, -Ri @ Ci, Re, -Re @ Cj, uv, p)
+        cal, _ = stereo.depth_at(img_i, img_j, K, Ri, -Ri @ Ci, Re, -Re @ Cj, uv, p, z_ground=z_ground)
+        ok = np.isfinite(raw) & np.isfinite(cal) & np.isfinite(exact)
+        assert ok.mean() > 0.9
+        assert sign * np.median(raw[ok] / z_ground[ok] - 1) > 0.02  # the error is provoked
+        assert abs(np.median(cal[ok] / z_ground[ok] - 1)) < 0.005
+        e_cal = np.median(np.abs(cal[ok] / z_ground[ok] - 1))
+        e_exact = np.median(np.abs(exact[ok] / z_ground[ok] - 1))
+        assert e_cal < 1.5 * e_exact
