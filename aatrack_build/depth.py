@@ -366,7 +366,9 @@ class StereoStructure:
         went 0.892 -> 0.904, 6000 0.566 -> 0.861 (structure marked 65.9 -> 86.9 %, ground marked as structure
         14.39 -> 0.25 %), 6200 0.879 -> 0.906, against 6202 0.762 -> 0.667 (three more false flags) and 5804 0.837
         -> 0.809; the held-out half's 0.910 -> 0.910 (5807 0.848 -> 0.862, 6101 0.891 -> 0.870); seq0 0.906 ->
-        0.905, seq1 0.898 -> 0.895 (``docs/measurements.md``, "Stereo pairs calibrated on their ground")."""
+        0.905, seq1 0.898 -> 0.895. On 20 other builds, not looked at while this was designed: tune half 0.903 ->
+        0.904, held-out half 0.918 -> 0.914, no bar changed (``docs/measurements.md``, "Stereo pairs calibrated
+        on their ground"). The sampled pairs are matched again in ``voxel_mesh`` (about 20 SGBM runs more)."""
         from . import stereo
 
         q = []
