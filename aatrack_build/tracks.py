@@ -66,7 +66,10 @@ class Config:
     and seq0 occlusion F1 0.897 -> 0.842, moving recall 0.970 -> 0.955: over a longer gap the straight chord the
     veto and the speed test assume is no longer the path (wrong joins on seq0's roundabout after 7 and 13 s).
     With the interval test, 15 s against 6 s: 5004 and 5006 gain the same, but seq0 occlusion F1 0.896 -> 0.843,
-    5001 IDF1 0.908 -> 0.874, 5005 0.885 -> 0.821."""
+    5001 IDF1 0.908 -> 0.874, 5005 0.885 -> 0.821. 8 s and 10 s (the tracks stage of 45 sweep builds and seq0/seq1
+    rerun on their calibrated depth maps): held-out 6207 IDF1 0.969 -> 0.998 and 6203 0.920 -> 0.946 at both, but
+    on the tune half 5800 0.932 -> 0.666, 5802 0.975 -> 0.898 and 5902 0.970 -> 0.917 at 8 s (wrong joins), and the
+    tune half's bars missed 25 -> 26 and 27."""
     stitch_speed_slack_ms: float = 3.0
     """... when the speed needed to bridge the gap is at most this above the faster of the tracklets' own speeds
     at the joined ends ...
@@ -92,6 +95,9 @@ class Config:
     5803 occlusion F1 0.906 -> 0.908. seq1 IDF1 0.984 -> 0.995 at both, seq0 the same; on the first sweep nothing
     moves at 1 m. No figure lower but 5904's occlusion F1 (0.957 -> 0.953). It is 1 m, not 2.5: at 2.5 m a gap
     of 1.6 s that needs 11 m/s between ends seen at 7 m/s would be joined."""
+    stitch_cut_error: bool = True
+    """... grown by each joined end's own error where its box is cut, by a canopy or the image border
+    (``cut_centre_errors``): a 1 m slack is a whole box's."""
     stitch_max_turn_deg: float = 90.0
     """... the chord across the gap within this angle of each tracklet's heading (a car on a 10 m roundabout
     turns 170 degrees in 6 s at 5 m/s: its chord lies 85 degrees off either heading). Set from that, not from
@@ -564,7 +570,14 @@ def _detectable(full: np.ndarray, drawn: np.ndarray, cfg: Config, W: int, H: int
 def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls: int, cams: "Cameras",
                            depth: DepthMaps, cfg: Config, W: int, H: int) -> int:
     """Frames strictly between f1 and f0 where an object moving straight from p1 to p0 would have been in plain
-    view (well inside the image, big enough to detect, no structure in front of it) and yet was not detected."""
+    view (well inside the image, big enough to detect, no structure in front of it) and yet was not detected.
+
+    A path that turns from one end's heading to the other's (a cubic Hermite curve, each tangent as long as the
+    chord) in place of the chord was measured and not kept (the tracks stage of 45 sweep builds and seq0/seq1
+    rerun): held-out 6007 IDF1 0.884 -> 1.000 (a car that turned out of the view and back), tune half 5800 0.932
+    -> 0.973, but seq0 0.982 -> 0.946, held-out 5001 0.951 -> 0.864, tune half 5004 0.971 -> 0.927 and 6204 moving
+    recall 0.941 -> 0.882: the curve bulges where the two ends' headings disagree and explains joins the chord
+    does not."""
     dims = CLASS_DIMS.get(cls, CLASS_DIMS[1])
     d = p0 - p1
     yaw = float(np.arctan2(d[1], d[0])) if np.linalg.norm(d) > 0.1 else 0.0
@@ -584,8 +597,43 @@ def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls
     return n
 
 
+def cut_centre_errors(groups: list[list[int]], det: dict, cams: Cameras, fps: float, cfg: Config) -> np.ndarray:
+    """How far each tracklet end's cast may lie from its vehicle's centre, in metres (0 elsewhere). A box cut by a
+    canopy or the image border covers the visible part only, and its centre lies up to half the hidden length from
+    the whole vehicle's: the hidden part is the box's area short of the class cuboid's box, projected at the cast
+    position along the tracklet's heading there (every heading's largest box where it is too slow to have one).
+
+    A car that drives under a canopy and out of it is seen at each end of the gap through cut boxes, so its casts
+    there lie up to half a car behind and ahead of it, and the gap reads faster than its ends: 9.3 m/s needed
+    between 3.1 and 2.8 m/s on 6203, 10.6 between 3.7 and 3.9 on 5901, 7.9 between 2.8 and 1.7 on seq1. These
+    were 12 of the 67 stitches the truth wanted and the stage missed on 45 sweep builds and seq0/seq1 (found reading
+    those misses on both halves; nothing here is fitted). Stitching with these errors (the tracks stage rerun on
+    the builds' calibrated depth maps; ``stitch_cut_error``): tune half IDF1 5806 0.949 -> 0.957, 6000 0.975 ->
+    0.996, 6006 0.978 -> 0.994, 6206 moving recall 0.944 -> 1.0, bars missed 25 -> 23; held-out IDF1 5901 0.927 ->
+    0.959, 6005 0.965 -> 0.976, 6203 0.920 -> 0.934, 6107 moving recall 0.875 -> 1.0 and occlusion F1 0.889 ->
+    0.923, bars missed 27 -> 24; seq1 IDF1 0.995 -> 0.999. The largest loss: 6000 occlusion F1 0.861 -> 0.857."""
+    err = np.zeros(len(det["frame"]))
+    if not cfg.stitch_cut_error:
+        return err
+    xy, fr, cls = det["_xy"], np.asarray(det["frame"]), np.asarray(det["class_id"], int)
+    for g in groups:
+        k = min(4, len(g) - 1)
+        for i, j in ((g[0], g[k]), (g[-1], g[-1 - k])):
+            f = int(fr[i])
+            if not cams.ok[f]:
+                continue
+            dims = CLASS_DIMS.get(int(cls[i]), CLASS_DIMS[1])
+            d = xy[i] - xy[j]
+            moving = k and np.linalg.norm(d) / max(abs(fr[i] - fr[j]), 1) * fps >= cfg.stitch_heading_min_speed_ms
+            yaws = [float(np.arctan2(d[1], d[0]))] if moving else np.deg2rad([0.0, 45.0, 90.0, 135.0])
+            full = max(float(np.prod(cams.box_of(f, xy[i], y, dims)[0][2:])) for y in yaws)
+            seen = float(det["w"][i]) * float(det["h"][i])
+            err[i] = max(0.0, 1.0 - seen / max(full, 1e-6)) * dims[0] / 2
+    return err
+
+
 def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarray, cfg: Config, fps: float,
-           plausible=None) -> list[list[int]]:
+           plausible=None, centre_error: np.ndarray | None = None) -> list[list[int]]:
     """Join tracklets whose end and start are plausibly one object hidden in between (greedy by cost), or seen in
     consecutive frames: linking splits a vehicle whose box's colour changes as it comes out of a canopy's shade or in
     across the image border, and the two parts' speeds, headings and mean colours still agree. Joining those too
@@ -608,7 +656,9 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
                       "d0": d_start, "d1": d_end,
                       "c": colour[g].mean(0), "cls": np.bincount(np.array(det["class_id"])[g]).argmax(),
                       "still": ground_motion(f, P, fps, cfg)[0] < cfg.moving_min_extent_m,
-                      "at": np.median(P, 0)})
+                      "at": np.median(P, 0),
+                      "e0": 0.0 if centre_error is None else centre_error[g[0]],
+                      "e1": 0.0 if centre_error is None else centre_error[g[-1]]})
     cand = []
     for a, A in enumerate(info_):
         for b, B in enumerate(info_):
@@ -620,7 +670,7 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             lo, hi = sorted((A["v1"], B["v0"]))
             dv_signed = need - float(np.clip(need, lo, hi))  # how far outside the ends' speeds
             dv = abs(dv_signed)
-            slack = cfg.stitch_position_error_m / dt * fps  # the ends' position error, as a speed over the gap
+            slack = (cfg.stitch_position_error_m + A["e1"] + B["e0"]) / dt * fps  # the ends' position error, as a speed
             dv_signed = float(np.clip(0.0, dv_signed - slack, dv_signed + slack))  # the cost keeps the raw excess
             dc = float(np.linalg.norm(A["c"] - B["c"]))
             if not _forward(B["p0"] - A["p1"], A["d1"], A["v1"], cfg) or not _forward(B["p0"] - A["p1"], B["d0"], B["v0"], cfg):
@@ -697,8 +747,9 @@ def tracklets(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: di
         n_vis = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
         return n_vis <= cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1
 
-    return stitch([g for g in groups if len(g) >= 2], det, det["_xy"], colour, cfg, m.sample_rate_hz,
-                  plausible), len(groups)
+    pieces = [g for g in groups if len(g) >= 2]
+    err = cut_centre_errors(pieces, det, cams, m.sample_rate_hz, cfg)
+    return stitch(pieces, det, det["_xy"], colour, cfg, m.sample_rate_hz, plausible, err), len(groups)
 
 
 def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:

@@ -45,6 +45,7 @@ RULES = {  # rule -> the parameters that switch it off
     "stitching allows the joined boxes' positions 1 m of error": {"stitch_position_error_m": 0.0},
     "a car standing in one place is stitched across any gap": {"stitch_standing_any_gap": False},
     "the path (and the occlusion cuboid) from the completed border-cut boxes": {"path_whole_boxes": False},
+    "stitching allows a cut end box its centre's error": {"stitch_cut_error": False},
 }
 ALTERNATIVES = {  # settings tried in place of a default and not kept
     "occluded from 8 % hidden (default 10 %, the truth's line)": {"depth_min_fraction": 0.08},

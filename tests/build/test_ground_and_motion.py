@@ -220,6 +220,38 @@ def test_stitching_allows_the_cast_positions_of_the_joined_boxes_their_error():
     assert not _stitch_two(tracks.Config(), fps, fast[:10], fast[10:])
 
 
+def test_a_car_cut_by_a_canopy_on_both_sides_of_its_gap_is_stitched_by_its_boxes_errors():
+    cfg, fps, L = tracks.Config(), 5.0, 4.4
+    n = 40
+    cams = _nadir_cams(n, 0.0)  # 10 px per metre
+    det = {k: [] for k in ("frame", "x", "y", "w", "h", "class_id")}
+    seen_frac = []
+    for f in range(n):
+        xc = -30.0 + 9.0 * f / fps  # 9 m/s along +x under a canopy over -5 < x < 5
+        lo, hi = xc - L / 2, xc + L / 2
+        lo, hi = (lo, min(hi, -5.0)) if xc < 0 else (max(lo, 5.0), hi)
+        if hi - lo < 0.3 * L:
+            continue
+        b, _ = cams.box_of(f, np.array([xc, 0.0]), 0.0, tracks.CLASS_DIMS[1])
+        x0 = 480 + lo * 10 if lo > xc - L / 2 else b[0]
+        x1 = 480 + hi * 10 if hi < xc + L / 2 else b[0] + b[2]
+        for k, v in zip(det, (f, x0, b[1], x1 - x0, b[3], 1)):
+            det[k].append(v)
+        seen_frac.append((hi - lo) / L)
+    fr = np.array(det["frame"])
+    uv = np.column_stack([np.array(det["x"]) + np.array(det["w"]) / 2, np.array(det["y"]) + np.array(det["h"]) / 2])
+    det["_xy"] = np.vstack([cams.to_ground(int(f), uv[k:k + 1], tracks.centre_height(1, cfg)) for k, f in enumerate(fr)])
+    cut = int(np.flatnonzero(np.diff(fr) > 1)[0])
+    a, b = list(range(cut + 1)), list(range(cut + 1, len(fr)))
+    assert seen_frac[a[-1]] < 0.7 and seen_frac[b[0]] < 0.7 and seen_frac[0] > 0.999
+    err = tracks.cut_centre_errors([a, b], det, cams, fps, cfg)
+    for i in (a[0], a[-1], b[0], b[-1]):  # half the hidden length, and nothing for a whole box
+        assert abs(err[i] - (1 - seen_frac[i]) * L / 2) < 0.25, (i, err[i], seen_frac[i])
+    colour = np.zeros((len(fr), 3))
+    assert tracks.stitch([a, b], det, det["_xy"], colour, cfg, fps, None, err) == [a + b]
+    assert tracks.stitch([a, b], det, det["_xy"], colour, cfg, fps) == [a, b]  # the 1 m of a whole box's error
+
+
 def test_the_stitching_gap_is_a_time_not_a_frame_count():
     cfg = tracks.Config()
     for fps in (5.0, 10.0, 25.0):
