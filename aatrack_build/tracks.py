@@ -165,6 +165,9 @@ class Config:
     """A cut box is completed from the track's nearest box clear of the border within this many frames: the parked
     cars the moving rule must reject keep their apparent size for as long as a hover lasts (the parked drift with
     10 frames and unbounded: ``python -m bench.tracks_rules``)."""
+    unclip_class_size: bool = True
+    """A track whose every box is cut (a vehicle entering the view in the last frames) is completed from its class
+    cuboid's box (``_class_boxes``), not left at its cut casts."""
     path_whole_boxes: bool = True
     """The ground path (and with it the cuboid the occlusion evidence ray-casts) is smoothed from the completed
     boxes' casts as the moving rule's is, not from the cut boxes'. A bus half below the image's edge of a hover
@@ -518,25 +521,64 @@ def unclipped_positions(groups: list[list[int]], det: dict, cams: Cameras, cfg: 
         ids = np.asarray(ids)
         clear = ids[~cut[ids].any(1)]
         if not len(clear):
-            continue
-        for i in ids[cut[ids].any(1)]:
-            j = clear[np.argmin(np.abs(fr[clear] - fr[i]))]
-            if abs(fr[j] - fr[i]) > cfg.unclip_max_frames or not cams.ok[fr[i]]:
+            if not cfg.unclip_class_size:
                 continue
+            whole = _class_boxes(ids, det, cams, cut)
+        for i in ids[cut[ids].any(1)]:
+            if not cams.ok[fr[i]]:
+                continue
+            if len(clear):
+                j = clear[np.argmin(np.abs(fr[clear] - fr[i]))]
+                if abs(fr[j] - fr[i]) > cfg.unclip_max_frames:
+                    continue
+                size = B[j, 2:]
+            else:
+                size = whole[i]
             x0, y0, w, h = B[i]
             x1, y1 = x0 + w, y0 + h
             l, t, r, b = cut[i]
             if l and not r:
-                x0 = x1 - max(w, B[j, 2])
+                x0 = x1 - max(w, size[0])
             elif r and not l:
-                x1 = x0 + max(w, B[j, 2])
+                x1 = x0 + max(w, size[0])
             if t and not b:
-                y0 = y1 - max(h, B[j, 3])
+                y0 = y1 - max(h, size[1])
             elif b and not t:
-                y1 = y0 + max(h, B[j, 3])
+                y1 = y0 + max(h, size[1])
             xy[i] = cams.to_ground(int(fr[i]), np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]),
                                    centre_height(det["class_id"][i], cfg))[0]
     return xy
+
+
+def _class_boxes(ids: np.ndarray, det: dict, cams: Cameras, cut: np.ndarray) -> dict[int, np.ndarray]:
+    """The whole box's size (w, h) for each of a track's detections when every one of its boxes is cut by the
+    border: its class cuboid's box at the cast position, along the track's drift where it drifts a metre or more
+    (the cut casts move the right way, at up to half the speed), else at the heading whose boxes best match the
+    sides the border does not cut.
+
+    Such a track was left at its cut casts, which move at half its speed: 5900's two cars entering in the last 6-8
+    frames read 1.0 m of path for 2.5-2.8 m, under the moving rule's 2 m. Completed (the tracks stage of 45 sweep
+    builds and seq0/seq1 rerun on their calibrated depth maps; ``unclip_class_size``): tune half 5900 moving recall
+    0.846 -> 1.0 and IDF1 0.976 -> 0.996, 6104 occlusion F1 0.729 -> 0.755, bars missed 23 -> 22; held-out 6207
+    moving recall 0.962 -> 1.0, 6007 occlusion F1 0.897 -> 0.904, bars missed 24 -> 23; but 5001 occlusion F1 0.915
+    -> 0.905 and 5807 0.862 -> 0.853 (held out). seq0/seq1 unchanged."""
+    xy, fr = det["_xy"], np.asarray(det["frame"])
+    B = np.column_stack([det["w"], det["h"]]).astype(float)
+    dims = CLASS_DIMS.get(int(np.bincount(np.asarray(det["class_id"])[ids]).argmax()), CLASS_DIMS[1])
+    ok = [i for i in ids if cams.ok[fr[i]]]
+    d = xy[ids[-1]] - xy[ids[0]]
+    if np.linalg.norm(d) >= 1.0:
+        yaws = [float(np.arctan2(d[1], d[0]))]
+    else:
+        yaws = list(np.deg2rad(np.arange(0.0, 180.0, 15.0)))
+    sizes = {y: {i: cams.box_of(int(fr[i]), xy[i], y, dims)[0][2:] for i in ok} for y in yaws}
+
+    def miss(y):  # relative mismatch on the uncut sides
+        e = [abs(sizes[y][i][k] - B[i, k]) / max(B[i, k], 1.0) for i in ok for k, (a, b) in
+             enumerate(((0, 2), (1, 3))) if not cut[i, a] and not cut[i, b]]
+        return float(np.median(e)) if e else 0.0
+
+    return sizes[min(yaws, key=miss)] if ok else {}
 
 
 def box_colours(frames: dict, det: dict, image_dir: Path) -> np.ndarray:

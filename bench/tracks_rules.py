@@ -46,6 +46,7 @@ RULES = {  # rule -> the parameters that switch it off
     "a car standing in one place is stitched across any gap": {"stitch_standing_any_gap": False},
     "the path (and the occlusion cuboid) from the completed border-cut boxes": {"path_whole_boxes": False},
     "stitching allows a cut end box its centre's error": {"stitch_cut_error": False},
+    "a track cut by the border in every box completed from its class's box": {"unclip_class_size": False},
 }
 ALTERNATIVES = {  # settings tried in place of a default and not kept
     "occluded from 8 % hidden (default 10 %, the truth's line)": {"depth_min_fraction": 0.08},

@@ -121,6 +121,35 @@ def test_a_parked_car_leaving_the_frame_does_not_drift_with_its_cut_boxes():
     assert extent < 0.5 * cfg.moving_min_extent_m
 
 
+def test_a_car_entering_the_view_in_the_last_frames_is_completed_from_its_class_box():
+    cfg = tracks.Config()
+    W, H, n = 960, 540, 12
+    cams = _nadir_cams(n, 0.0)  # the image's left edge lies at x = -48 m
+    det = {k: [] for k in ("frame", "x", "y", "w", "h")}
+    truth = []
+    for f in range(n):
+        car = np.array([-50.0 + 0.4 * f, 0.0])  # 2 m/s along +x, entering across the left border
+        b, _ = cams.box_of(f, car, 0.0, tracks.CLASS_DIMS[1])
+        x1 = b[0] + b[2]
+        if x1 < 12 or b[0] > 0:  # too little of it in view, or whole
+            continue
+        for k, v in zip(det, (f, 0.0, b[1], x1, b[3])):
+            det[k].append(v)
+        truth.append(car)
+    det["class_id"] = [1] * len(det["frame"])
+    fr = np.array(det["frame"])
+    assert len(fr) >= 5 and all(x <= cfg.border_px for x in det["x"])  # never seen whole
+    uv = np.column_stack([np.array(det["x"]) + np.array(det["w"]) / 2, np.array(det["y"]) + np.array(det["h"]) / 2])
+    det["_xy"] = np.vstack([cams.to_ground(int(f), uv[k:k + 1], tracks.centre_height(1, cfg))
+                            for k, f in enumerate(fr)])
+    truth = np.array(truth)
+    whole = tracks.unclipped_positions([list(range(len(fr)))], det, cams, cfg, W, H)
+    assert np.abs(det["_xy"][:, 0] - truth[:, 0]).max() > 1.0  # the cut casts lag, by up to half a car
+    assert np.abs(whole - truth).max() < 0.3
+    plain = tracks.unclipped_positions([list(range(len(fr)))], det, cams, tracks.Config(unclip_class_size=False), W, H)
+    assert np.array_equal(plain, det["_xy"])
+
+
 def test_a_short_glimpse_of_a_passing_car_reads_its_whole_extent():
     cfg = tracks.Config()
     fr = np.arange(5)
