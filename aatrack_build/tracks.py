@@ -684,7 +684,8 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
     0.9808 -> 0.9811; no figure of the 26 sequences lower.
 
     ``plausible(a_end_xy, b_start_xy, f_end, f_start, cls)`` may veto a join (a gap the object could not have
-    been hidden in)."""
+    been hidden in); ``centre_error`` (metres per detection, ``cut_centre_errors``) widens the position slack at
+    each joined end."""
     fr = np.array(det["frame"])
     info_ = []
     for g in groups:
