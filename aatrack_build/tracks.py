@@ -686,44 +686,19 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
     ``plausible(a_end_xy, b_start_xy, f_end, f_start, cls)`` may veto a join (a gap the object could not have
     been hidden in); ``centre_error`` (metres per detection, ``cut_centre_errors``) widens the position slack at
     each joined end."""
-    fr = np.array(det["frame"])
-    info_ = []
-    for g in groups:
-        f = fr[g]
-        P = xy[g]
-        k = min(4, len(g) - 1)
-        d_end, d_start = P[-1] - P[-1 - k], P[k] - P[0]  # zero for a single detection (k = 0)
-        v_end = np.linalg.norm(d_end) / max(f[-1] - f[-1 - k], 1) * fps
-        v_start = np.linalg.norm(d_start) / max(f[k] - f[0], 1) * fps
-        info_.append({"f0": f[0], "f1": f[-1], "p0": P[0], "p1": P[-1], "v0": v_start, "v1": v_end,
-                      "d0": d_start, "d1": d_end,
-                      "c": colour[g].mean(0), "cls": np.bincount(np.array(det["class_id"])[g]).argmax(),
-                      "still": ground_motion(f, P, fps, cfg)[0] < cfg.moving_min_extent_m,
-                      "at": np.median(P, 0),
-                      "e0": 0.0 if centre_error is None else centre_error[g[0]],
-                      "e1": 0.0 if centre_error is None else centre_error[g[-1]]})
+    return stitch_ends(groups, [tracklet_ends(g, det, xy, colour, cfg, fps, centre_error) for g in groups], cfg, fps,
+                       plausible)
+
+
+def stitch_ends(groups: list[list[int]], info_: list[dict], cfg: Config, fps: float, plausible=None) -> list[list[int]]:
+    """``stitch`` on the tracklets' ``tracklet_ends``: every pair's ``join_cost``, then the cheapest joins first,
+    each end joined once and no cycle."""
     cand = []
     for a, A in enumerate(info_):
         for b, B in enumerate(info_):
-            dt = B["f0"] - A["f1"]
-            parked = cfg.stitch_standing_any_gap and _standing_pair(A, B, cfg)
-            if a == b or dt < 1 or (dt > cfg.stitch_max_s * fps and not parked) or A["cls"] != B["cls"]:
-                continue
-            need = np.linalg.norm(B["p0"] - A["p1"]) / dt * fps
-            lo, hi = sorted((A["v1"], B["v0"]))
-            dv_signed = need - float(np.clip(need, lo, hi))  # how far outside the ends' speeds
-            dv = abs(dv_signed)
-            slack = (cfg.stitch_position_error_m + A["e1"] + B["e0"]) / dt * fps  # the ends' position error, as a speed
-            dv_signed = float(np.clip(0.0, dv_signed - slack, dv_signed + slack))  # the cost keeps the raw excess
-            dc = float(np.linalg.norm(A["c"] - B["c"]))
-            if not _forward(B["p0"] - A["p1"], A["d1"], A["v1"], cfg) or not _forward(B["p0"] - A["p1"], B["d0"], B["v0"], cfg):
-                continue
-            if not _stays(A, B, cfg):
-                continue
-            if -cfg.stitch_speed_drop_ms <= dv_signed <= cfg.stitch_speed_slack_ms and dc <= cfg.stitch_max_colour and (
-                    plausible is None or plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"]))):
-                wait = 0.0 if parked else dt / (cfg.stitch_max_s * fps)  # a standing car's wait is no evidence
-                cand.append((dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + wait, a, b))
+            cost = join_cost(A, B, cfg, fps, plausible)[0] if a != b else None
+            if cost is not None:
+                cand.append((cost, a, b))
     nxt, prv = {}, {}
     for _, a, b in sorted(cand):
         if a not in nxt and b not in prv:
@@ -744,6 +719,57 @@ def stitch(groups: list[list[int]], det: dict, xy: np.ndarray, colour: np.ndarra
             chain += groups[x]
         out.append(chain)
     return out
+
+
+def tracklet_ends(g: list[int], det: dict, xy: np.ndarray, colour: np.ndarray, cfg: Config, fps: float,
+                  centre_error: np.ndarray | None = None) -> dict:
+    """What stitching weighs of a tracklet (detection ids ``g``): its first and last frames and casts, its speeds
+    and directions over the last few detections at either end, its mean colour, class and median position, whether
+    it stands still, and its ends' cut-box errors."""
+    f = np.asarray(det["frame"])[g]
+    P = xy[g]
+    k = min(4, len(g) - 1)
+    d_end, d_start = P[-1] - P[-1 - k], P[k] - P[0]  # zero for a single detection (k = 0)
+    return {"f0": f[0], "f1": f[-1], "p0": P[0], "p1": P[-1],
+            "v0": np.linalg.norm(d_start) / max(f[k] - f[0], 1) * fps,
+            "v1": np.linalg.norm(d_end) / max(f[-1] - f[-1 - k], 1) * fps, "d0": d_start, "d1": d_end,
+            "c": colour[g].mean(0), "cls": np.bincount(np.array(det["class_id"])[g]).argmax(),
+            "still": ground_motion(f, P, fps, cfg)[0] < cfg.moving_min_extent_m, "at": np.median(P, 0),
+            "e0": 0.0 if centre_error is None else centre_error[g[0]],
+            "e1": 0.0 if centre_error is None else centre_error[g[-1]]}
+
+
+def join_cost(A: dict, B: dict, cfg: Config, fps: float, plausible=None) -> tuple[float | None, str]:
+    """The cost of joining tracklet ``A``'s end to ``B``'s start (``tracklet_ends``), or None and the rule that
+    refuses it: "overlap", "gap" (hidden longer than ``stitch_max_s``), "class", "heading" (``_forward``), "stands
+    elsewhere" (``_stays``), "speed", "colour" or "in plain view" (``plausible``'s veto, tested last: it ray-casts)."""
+    dt = B["f0"] - A["f1"]
+    parked = cfg.stitch_standing_any_gap and _standing_pair(A, B, cfg)
+    if dt < 1:
+        return None, "overlap"
+    if dt > cfg.stitch_max_s * fps and not parked:
+        return None, "gap"
+    if A["cls"] != B["cls"]:
+        return None, "class"
+    need = np.linalg.norm(B["p0"] - A["p1"]) / dt * fps
+    lo, hi = sorted((A["v1"], B["v0"]))
+    dv_signed = need - float(np.clip(need, lo, hi))  # how far outside the ends' speeds
+    dv = abs(dv_signed)
+    slack = (cfg.stitch_position_error_m + A["e1"] + B["e0"]) / dt * fps  # the ends' position error, as a speed
+    dv_signed = float(np.clip(0.0, dv_signed - slack, dv_signed + slack))  # the cost keeps the raw excess
+    dc = float(np.linalg.norm(A["c"] - B["c"]))
+    if not _forward(B["p0"] - A["p1"], A["d1"], A["v1"], cfg) or not _forward(B["p0"] - A["p1"], B["d0"], B["v0"], cfg):
+        return None, "heading"
+    if not _stays(A, B, cfg):
+        return None, "stands elsewhere"
+    if not -cfg.stitch_speed_drop_ms <= dv_signed <= cfg.stitch_speed_slack_ms:
+        return None, "speed"
+    if dc > cfg.stitch_max_colour:
+        return None, "colour"
+    if plausible is not None and not plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"])):
+        return None, "in plain view"
+    wait = 0.0 if parked else dt / (cfg.stitch_max_s * fps)  # a standing car's wait is no evidence
+    return dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + wait, ""
 
 
 def _stays(A: dict, B: dict, cfg: Config) -> bool:
@@ -777,10 +803,10 @@ def _forward(chord: np.ndarray, heading: np.ndarray, speed: float, cfg: Config) 
     return c >= np.cos(np.deg2rad(cfg.stitch_max_turn_deg))
 
 
-def tracklets(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: dict, cams: Cameras,
-              depth: DepthMaps) -> tuple[list[list[int]], int]:
-    """Detection ids per track after linking and stitching (``det["_xy"]`` gets each box's ground position), and
-    how many tracklets linking made."""
+def tracklet_pieces(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: dict, cams: Cameras,
+                    depth: DepthMaps) -> tuple[list[list[int]], list[list[int]], list[dict], object]:
+    """Linking's tracklets (detection ids; ``det["_xy"]`` gets each box's ground position), those of two or more
+    detections that stitching joins, their ``tracklet_ends`` and the veto ``join_cost`` takes."""
     W, H = frames["width"][0], frames["height"][0]
     _, image_dir = mf.input_paths(m, layout)
     colour = box_colours(frames, det, image_dir)
@@ -792,7 +818,16 @@ def tracklets(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: di
 
     pieces = [g for g in groups if len(g) >= 2]
     err = cut_centre_errors(pieces, det, cams, m.sample_rate_hz, cfg)
-    return stitch(pieces, det, det["_xy"], colour, cfg, m.sample_rate_hz, plausible, err), len(groups)
+    ends = [tracklet_ends(g, det, det["_xy"], colour, cfg, m.sample_rate_hz, err) for g in pieces]
+    return groups, pieces, ends, plausible
+
+
+def tracklets(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: dict, cams: Cameras,
+              depth: DepthMaps) -> tuple[list[list[int]], int]:
+    """Detection ids per track after linking and stitching (``det["_xy"]`` gets each box's ground position), and
+    how many tracklets linking made."""
+    groups, pieces, ends, plausible = tracklet_pieces(cfg, layout, m, frames, det, cams, depth)
+    return stitch_ends(pieces, ends, cfg, m.sample_rate_hz, plausible), len(groups)
 
 
 def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:

@@ -186,6 +186,27 @@ def _stitch_two(cfg, fps, a, b):
     return tracks.stitch([ga, gb], det, xy, np.zeros((len(rows), 3)), cfg, fps) == [ga + gb]
 
 
+def test_a_refused_join_names_the_rule_that_refused_it():
+    cfg, fps = tracks.Config(), 5.0
+    seen = [(k / fps, 7.0 * k / fps) for k in range(10)]  # 7 m/s, last seen at 1.8 s
+
+    def cost(b):
+        rows = seen + b
+        det = {"frame": [int(round(t * fps)) for t, _ in rows], "class_id": [1] * len(rows)}
+        xy = np.array([[x, 0.0] for _, x in rows])
+        ends = [tracks.tracklet_ends(g, det, xy, np.zeros((len(rows), 3)), cfg, fps)
+                for g in (list(range(len(seen))), list(range(len(seen), len(rows))))]
+        return tracks.join_cost(ends[0], ends[1], cfg, fps)
+
+    on = lambda t0, v: [(t0 + k / fps, 12.6 + v * (t0 - 1.8) + 7.0 * k / fps) for k in range(5)]  # noqa: E731
+    c, why = cost(on(3.4, 7.0))  # 1.6 s hidden at its own speed
+    assert c is not None and why == ""
+    assert cost(on(3.4, 11.0)) == (None, "speed")
+    assert cost(on(1.8 + 1.5 * cfg.stitch_max_s, 7.0)) == (None, "gap")
+    assert cost([(3.4 + k / fps, 20.0 - 7.0 * k / fps) for k in range(5)]) == (None, "heading")  # driving back
+    assert cost(on(1.0, 7.0)) == (None, "overlap")
+
+
 def test_stitching_tests_the_gap_speed_against_both_ends_not_their_mean():
     cfg = tracks.Config()
     fps = 5.0
