@@ -554,7 +554,8 @@ def _class_boxes(ids: np.ndarray, det: dict, cams: Cameras, cut: np.ndarray) -> 
     """The whole box's size (w, h) for each of a track's detections when every one of its boxes is cut by the
     border: its class cuboid's box at the cast position, along the track's drift where it drifts a metre or more
     (the cut casts move the right way, at up to half the speed), else at the heading whose boxes best match the
-    sides the border does not cut.
+    sides the border does not cut. The metre was set, not varied: twice the median path of a parked car's track
+    on the sweeps' builds (0.44-0.48 m), so a parked car's jitter gives no heading.
 
     Such a track was left at its cut casts, which move at half its speed: 5900's two cars entering in the last 6-8
     frames read 1.0 m of path for 2.5-2.8 m, under the moving rule's 2 m. Completed (the tracks stage of 45 sweep
