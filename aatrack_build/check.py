@@ -249,13 +249,20 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
               d["ground_marked_structure_pct"], cfg.max_depth_ground_as_structure_pct, enforce=t)
         k = quality.tracks(layout)
         truth["tracks"] = k
+        linked = not (m.source.tracks or m.source.target)  # imported tracks were not stitched here
+        if linked and k["idf1"] < cfg.min_idf1:
+            from .tracks import Config as TracksConfig
+
+            tc = mf.build_config(TracksConfig, dict(m.stages.get("tracks", {})), f"{m.path}: [stages.tracks]")
+            k["why"]["splits"] = quality.identity_splits(layout, m, tc)
         for key, lim, ge in (("idf1", cfg.min_idf1, True), ("moving_precision", cfg.min_moving_precision, True),
                              ("moving_recall", cfg.min_moving_recall, True), ("occlusion_f1", cfg.min_occlusion_f1, True)):
             if k[key] is None:  # undefined: nothing occluded in the truth
                 c.add(f"truth: {key}", True, None, lim, f"no occluded row in the truth; {k['occlusion_false_flags']} "
                       "rows flagged", enforce=t)
                 continue
-            c.add(f"truth: {key}", k[key] >= lim, k[key], lim, enforce=t)
+            why = quality.splits_text(k["why"]["splits"]) if key == "idf1" and "splits" in k["why"] else ""
+            c.add(f"truth: {key}", k[key] >= lim, k[key], lim, why, enforce=t)
     pics = {}
     if di is not None and tr is not None and not c.failed():
         from . import pictures

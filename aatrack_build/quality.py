@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -162,6 +163,15 @@ def detection_objects(of: dict, det: dict) -> list:
             zip(det["frame"], det["x"], det["y"], det["w"], det["h"])]
 
 
+def _truth_moving(objs: dict, det_oid: list) -> set:
+    """The truth's moving objects the tracks are scored on: those with at least 5 detected boxes."""
+    n_det: dict[int, int] = {}
+    for o in det_oid:
+        if o is not None:
+            n_det[o] = n_det.get(o, 0) + 1
+    return {o for o, mv in zip(objs["oid"], objs["moving"]) if mv and n_det.get(o, 0) >= 5}
+
+
 def tracks(layout: Layout) -> dict:
     """Tracks against truth: IDF1, moving-object selection precision/recall, occlusion-flag F1, counts."""
     from scipy.optimize import linear_sum_assignment
@@ -170,14 +180,9 @@ def tracks(layout: Layout) -> dict:
     objs = schema.read_parquet(layout.truth / "objects.parquet", "truth_objects").to_pydict()
     det = schema.read_parquet(layout.detections, "detections").to_pydict()
     tr = schema.read_parquet(layout.tracks, "tracks").to_pydict()
-    moving = {o for o, mv in zip(objs["oid"], objs["moving"]) if mv}
     det_oid = detection_objects(of, det)
     vis = {(o, f): v for o, f, v in zip(of["oid"], of["frame"], of["visible_fraction"])}
-    n_det = {}
-    for o in det_oid:
-        if o is not None:
-            n_det[o] = n_det.get(o, 0) + 1
-    truth_moving = {o for o in moving if n_det.get(o, 0) >= 5}
+    truth_moving = _truth_moving(objs, det_oid)
     # detected boxes of the moving objects per track (the moving selection and the why of the misses)
     tids = sorted(set(tr["track_id"]))
     gt = sorted(truth_moving)
@@ -324,3 +329,58 @@ def _why(layout: Layout, truth_moving, major, M, r, c, det_oid, of, tr) -> dict:
     return {"missed_moving": missed, "moving_boxes": total,
             "moving_boxes_in_no_track": total - in_tracks,
             "moving_boxes_in_other_identity": int(in_tracks - matched)}
+
+
+def identity_splits(layout: Layout, m, cfg) -> list[dict]:
+    """Where stitching left a moving object of the truth in pieces (the check's "why" for a missed IDF1): each pair
+    of the object's consecutive tracklets (linking's, most of whose boxes are the object's) whose boxes ended in
+    different kept tracks, or one of them in none, with the rule ``tracks.join_cost`` names for refusing the join
+    under the build's tracks config ``cfg``; "joinable" where it allows it and stitching's greedy choice joined an
+    end elsewhere. It runs linking again (the boxes' colours read the frames)."""
+    from . import tracks as T
+
+    of = schema.read_parquet(layout.truth / "object_frames.parquet", "truth_object_frames").to_pydict()
+    objs = schema.read_parquet(layout.truth / "objects.parquet", "truth_objects").to_pydict()
+    tr = schema.read_parquet(layout.tracks, "tracks").to_pydict()
+    frames, det, cams, depth = T.stage_inputs(layout)
+    _, pieces, ends, plausible = T.tracklet_pieces(cfg, layout, m, frames, det, cams, depth)
+    det_oid = detection_objects(of, det)
+    truth_moving = _truth_moving(objs, det_oid)
+    track_of = {d: t for t, src, d in zip(tr["track_id"], tr["source"], tr["det_id"]) if src == "detected"}
+    fps = m.sample_rate_hz
+    own: dict[int, list[int]] = {}  # object -> its tracklets (indices into pieces) in time order
+    for k, g in enumerate(pieces):
+        ids = [det_oid[i] for i in g]
+        o = _majority(ids)
+        if o in truth_moving and 2 * ids.count(o) > len(g):
+            own.setdefault(o, []).append(k)
+    out = []
+    for o, ks in sorted(own.items()):
+        ks.sort(key=lambda k: (ends[k]["f0"], ends[k]["f1"]))
+        for a, b in zip(ks, ks[1:]):
+            ta, tb = (_majority([track_of.get(i) for i in pieces[k]]) for k in (a, b))
+            if ta == tb:
+                continue
+            cost, rule = T.join_cost(ends[a], ends[b], cfg, fps, plausible)
+            f1, f0 = int(ends[a]["f1"]), int(ends[b]["f0"])
+            out.append({"oid": int(o), "frames": [f1, f0], "hidden_s": round((f0 - f1) / fps, 2),
+                        "boxes": [len(pieces[a]), len(pieces[b])], "tracks": [ta, tb],
+                        "rule": "joinable" if cost is not None else rule})
+    return out
+
+
+def splits_text(splits: list[dict], shown: int = 6) -> str:
+    """``identity_splits`` in one line: how many, per rule, and the first ``shown`` of them."""
+    if not splits:
+        return "no moving object split between tracks"
+    rules = Counter(x["rule"] for x in splits)
+    head = ", ".join(f"{r} {n}" for r, n in rules.most_common())
+    each = "; ".join(f"object {x['oid']} frames {x['frames'][0]}-{x['frames'][1]} ({x['hidden_s']:g} s): {x['rule']}"
+                     for x in splits[:shown])
+    more = f"; {len(splits) - shown} more" if len(splits) > shown else ""
+    return f"{len(splits)} splits of moving objects between tracks, by the rule refusing the join ({head}): {each}{more}"
+
+
+def _majority(xs: list):
+    """The most frequent item (the first seen of a tie)."""
+    return Counter(xs).most_common(1)[0][0]

@@ -831,12 +831,16 @@ def tracklets(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: di
     return stitch_ends(pieces, ends, cfg, m.sample_rate_hz, plausible), len(groups)
 
 
-def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
+def stage_inputs(layout: Layout) -> tuple[dict, dict, Cameras, DepthMaps]:
+    """What the stage reads: the frames, the detections, the cameras over the ground and the depth maps."""
     frames = schema.read_parquet(layout.frames, "frames").to_pydict()
     det = schema.read_parquet(layout.detections, "detections").to_pydict()
     poses = schema.read_parquet(layout.poses, "poses").to_pydict()
-    cams = Cameras(poses, Ground.load(layout.ground_plane))
-    depth = DepthMaps(layout.depth, cache_frames=4)
+    return frames, det, Cameras(poses, Ground.load(layout.ground_plane)), DepthMaps(layout.depth, cache_frames=4)
+
+
+def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
+    frames, det, cams, depth = stage_inputs(layout)
     W, H = frames["width"][0], frames["height"][0]
     if m.source.tracks or m.source.target:
         if m.source.tracks:

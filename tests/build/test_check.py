@@ -104,6 +104,34 @@ def test_the_truth_breakdown_says_where_a_dropped_track_went(damaged):
     assert w1["moving_boxes"] == w0["moving_boxes"]
 
 
+def test_a_split_identity_names_the_stitching_rule_that_refused_the_join(damaged, cli):
+    """The check's "why" for a missed IDF1 (quality.identity_splits): built with stitching allowed no gap, the tiny
+    object hidden for 3.4 s comes apart into two tracks, IDF1 falls, and the split between its tracklets names the
+    rule "gap" in quality.json and in the IDF1 check's line; with the stage's config it is one track, no split."""
+    from pathlib import Path
+
+    from aatrack_build import quality, tracks
+    from aatrack_core import manifest as mf
+    from aatrack_core.layout import Layout
+
+    lay, m = Layout(damaged, "tiny"), mf.load("tiny")
+    whole = {(w["oid"], tuple(w["frames"])) for w in quality.identity_splits(lay, m, tracks.Config())}
+    idf1 = json.loads(lay.quality.read_text())["truth"]["tracks"]["idf1"]
+    man = damaged / "tiny.toml"
+    man.write_text(Path(m.path).read_text() + "\n[stages.tracks]\nstitch_max_s = 0.0\nstitch_standing_any_gap = false\n")
+    code, err, _ = cli("build", man, "--root", damaged)
+    assert code == 0, err
+    q = json.loads(lay.quality.read_text())
+    k = q["truth"]["tracks"]
+    assert k["idf1"] < idf1
+    new = [x for x in k["why"]["splits"] if (x["oid"], tuple(x["frames"])) not in whole]
+    assert new and all(x["rule"] == "gap" for x in new), k["why"]["splits"]
+    long = max(new, key=lambda x: x["hidden_s"])
+    assert long["hidden_s"] > 1.0 and min(long["boxes"]) >= 5 and long["tracks"][0] != long["tracks"][1]
+    line = [c for c in q["checks"] if c["check"] == "truth: idf1"][0]["detail"]
+    assert f"object {long['oid']} frames {long['frames'][0]}-{long['frames'][1]}" in line and "gap" in line
+
+
 def test_identity_metrics_are_trackeval_s_on_a_split_track():
     """One object seen in ten frames, its track split in two halves: IDF1 = 2 * 5 / (10 + 10) = 0.5; every box
     detected and every association right half the time: HOTA = sqrt(DetA 1 * AssA 0.5)."""
