@@ -52,12 +52,16 @@ def import_images(db: Path, image_dir: Path, names: list[str], camera_model: str
 
 
 def extract(db: Path, image_dir: Path, names: list[str], camera_model: str, camera_params: list[float],
-            max_features: int, threads: int, first_octave: int = -1, mask_dir: Path | None = None) -> None:
-    """SIFT on the CPU for images already in the database (see import_images); ``mask_dir`` holds per-image masks."""
+            max_features: int, threads: int, first_octave: int = -1, mask_dir: Path | None = None,
+            max_image_size: int = 0) -> None:
+    """SIFT on the CPU for images already in the database (see import_images); ``mask_dir`` holds per-image masks;
+    ``max_image_size`` > 0: from the image scaled down to that longer side (the keypoints scaled back)."""
     reader = _reader(camera_model, camera_params, mask_dir)
     ex = pycolmap.FeatureExtractionOptions()
     ex.num_threads = threads
     ex.use_gpu = False
+    if max_image_size > 0:
+        ex.max_image_size = max_image_size
     ex.sift.max_num_features = max_features
     ex.sift.first_octave = first_octave
     pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,

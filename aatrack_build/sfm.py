@@ -100,6 +100,21 @@ class Config:
     masks and options) extracted in 19.3 instead of 30.3 s, matched in 18.2 instead of 39.3 s and mapped in 37.0
     instead of 111.1 s, but with 2,772 instead of 6,308 points, camera error 0.042 instead of 0.030 % of the path
     and the focal length +0.80 instead of +0.36 % off the truth."""
+    register_max_image_size: int = 640
+    """With keyframes (``keyframe_step``), the other frames, which are registered to the finished model and not
+    mapped, are extracted from the image scaled down to this many pixels on its longer side (COLMAP's
+    ``max_image_size``, the keypoints scaled back to the frame's pixels); the keyframes, which make the model and
+    hold the focal length, keep the full image. Where the keyframes do not hold and every frame is mapped, every
+    frame is extracted at full size again. 0: every frame at full size. 640 is the sweep's frame width, at which
+    every frame of its variants is extracted, mapped and held to the camera bar. ``python -m bench.run
+    sfm_mapping`` (``BENCH_SFM_SEQS=seq0 BENCH_MAP_FRAMES=500``: seq0's first 500 frames, step 2, side by side),
+    the default on full-size features -> with this: extraction 0.159 -> 0.109 s per frame, matching 0.115 ->
+    0.107, mapping and registration 0.267 -> 0.239, SfM in all 0.540 -> 0.456 (1.18x); camera error 0.0177 ->
+    0.0191 % of the path, focal length +0.18 % off the truth either way. The SfM stage of seq0 (887 frames, step
+    4) rerun on the same frames, without -> with: camera error 0.0191 -> 0.0213 % of the path, scale -0.18 ->
+    -0.17 %, and from the depth and tracks stages rerun on it AbsRel 0.184 -> 0.175 %, structure marked 97.96 ->
+    97.94 %, IDF1 0.982 either way, occlusion F1 0.905 -> 0.903 (docs/measurements.md, "The registered frames'
+    features from the scaled-down image")."""
     min_frame_features: int = 200
     """Where the model leaves frames out (fewer than ``keyframes_min_registered`` of them registered), the frames
     whose extraction found fewer features than this are extracted again from the octave below ``first_octave`` (the
@@ -313,7 +328,18 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     work.mkdir(parents=True, exist_ok=True)
     log = work / "log"
     plan = match_plan(cfg, names, step)
-    db, timing = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan)
+    scaled = scaled_frames(cfg, names, step, W, H)
+    db, timing = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan, scaled=scaled)
+
+    def full_size(plan: set, base: Path | None) -> Path:
+        """The matched database of every frame's full-size features (``scaled`` is then empty)."""
+        nonlocal scaled
+        db, more = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan,
+                                         base=None if scaled else base)
+        scaled = []
+        for k in ("extract_s", "match_s"):
+            timing[k] = timing.get(k, 0.0) + more.get(k, 0.0)
+        return db
     hfov, hfov_source = focal_prior(cfg, layout, W, H)
 
     def prepare(db: Path) -> int:
@@ -401,8 +427,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 info(f"  sfm: {rec.num_reg_images()} of {len(keys)} keyframes and {len(extra)} of the {len(rest)} other "
                      f"frames registered: mapping every frame")
                 plan = plan | match_plan(cfg, names, 1)
-                db, more = _features_and_matches(cfg, layout, image_dir, names, W, H, work, log, plan, base=db)
-                timing["match_s"] = timing.get("match_s", 0.0) + more.get("match_s", 0.0)
+                db = full_size(plan, db)
                 prepare(db)
                 t0 = time.time()
                 keys, extra = names, {}
@@ -412,6 +437,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         registered = (rec.num_reg_images() if rec is not None else 0) + len(extra)
         sparse = []
         if registered < cfg.keyframes_min_registered * len(names):
+            if scaled:  # the keyframes gave no model (else every frame was mapped on full-size features): the
+                db = full_size(plan, None)  # frames' own features at full size say which are sparse
             counts = colmap.feature_counts(db)
             sparse = [n for n in names if counts[n] < cfg.min_frame_features]
         if sparse:
@@ -466,6 +493,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         "focal_refinement_rejected_pct": rejected,
         "masked_pixel_fraction": timing.pop("masked_fraction", None),
         "low_texture_frames": timing.pop("low_texture_frames", 0),
+        "frames_extracted_scaled": len(scaled), "scaled_max_image_size": cfg.register_max_image_size if scaled else None,
         "horizon_tilt_rms_deg": horizon_tilt(ps), "initial_pair": list(init_pair) if init_pair else None,
         "pose_priors": n_priors,
         "keyframe_step": step if len(keys) < len(names) else 1, "keyframes": len(keys),
@@ -512,7 +540,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     return layout.sfm
 
 
-FEATURE_KEYS = ("max_features", "first_octave", "mask_vehicles")
+FEATURE_KEYS = ("max_features", "first_octave", "mask_vehicles")  # and the scaled frames, ``scaled_frames``
 """The settings features depend on; a change of any other setting reuses them (as hloc keys its features)."""
 CACHE_KEEP = 2
 """Feature and match databases kept per sequence (the newest by use): two lets a user switch between two settings
@@ -550,9 +578,37 @@ def match_plan(cfg: Config, names: list[str], step: int) -> set[tuple[str, str]]
     return {(names[a], names[b]) for a, b in pairs}
 
 
+def scaled_frames(cfg: Config, names: list[str], step: int, W: int, H: int) -> list[str]:
+    """The frames extracted from the scaled-down image (``Config.register_max_image_size``): those between the
+    keyframes, where the image is larger than that."""
+    if step < 2 or cfg.register_max_image_size <= 0 or max(W, H) <= cfg.register_max_image_size:
+        return []
+    return [n for i, n in enumerate(names) if i % step]
+
+
+def extract_frames(cfg: Config, db: Path, image_dir: Path, names: list[str], params: list[float],
+                   masks: Path | None, scaled: list[str] = ()) -> None:
+    """A new database of these frames (in this order) with their SIFT features, as the stage extracts them:
+    ``masks`` holds the vehicle masks (``write_masks``), ``scaled`` the frames extracted from the scaled-down image
+    (``scaled_frames``)."""
+    from . import colmap
+
+    colmap.import_images(db, image_dir, names, cfg.camera_model, params)
+    chunk = 25
+    small = set(scaled)
+    for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
+        part = names[k:k + chunk]
+        for sub, size in (([n for n in part if n not in small], 0),
+                          ([n for n in part if n in small], cfg.register_max_image_size)):
+            if sub:
+                colmap.extract(db, image_dir, sub, cfg.camera_model, params, cfg.max_features, cfg.threads,
+                               cfg.first_octave, mask_dir=masks, max_image_size=size)
+
+
 def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: list[str], W: int, H: int,
                           work: Path, log: Path, pairs: set[tuple[str, str]], base: Path | None = None,
-                          again: tuple[Path, list[str]] | None = None) -> tuple[Path, dict]:
+                          again: tuple[Path, list[str]] | None = None,
+                          scaled: list[str] = ()) -> tuple[Path, dict]:
     """The matched database for these frames and settings, from the stage's cache when one was made before.
 
     Features are keyed by the frames' pixels, the detection boxes (they make the masks) and ``FEATURE_KEYS``; matches by the
@@ -560,7 +616,8 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
     features) when given, so the pairs it holds are not matched again. A killed run resumes from the last database
     finished: each is written under a temporary name and renamed when complete. ``again``: a matched database of
     these frames and the frames among them whose features are extracted again from the octave below
-    (``Config.min_frame_features``), on a copy of it without its matches. Returns the database and the phases' times (``reused`` lists the phases taken from the cache)."""
+    (``Config.min_frame_features``), on a copy of it without its matches. ``scaled``: the frames extracted from the
+    scaled-down image (``scaled_frames``). Returns the database and the phases' times (``reused`` lists the phases taken from the cache)."""
     from . import colmap
 
     from . import vehicle_mask
@@ -572,6 +629,8 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
                     "boxes": vehicle_mask.boxes_digest(layout.detections) if cfg.mask_vehicles else None,
                     "code": code_version(vehicle_mask) if cfg.mask_vehicles else None,
                     **{k: c[k] for k in FEATURE_KEYS}})
+    if scaled:
+        fkey = _digest({"features": fkey, "scaled": [cfg.register_max_image_size, *scaled]})
     if again:
         fkey = _digest({"features": fkey, "again": sorted(again[1])})
     mkey = _digest({"features": fkey, "pairs": sorted(pairs)})
@@ -597,11 +656,7 @@ def _features_and_matches(cfg: Config, layout: Layout, image_dir: Path, names: l
                 colmap.extract_again(tmp, image_dir, again[1], cfg.camera_model, params, cfg.max_features,
                                      cfg.threads, cfg.first_octave - 1, mask_dir=masks)
             else:
-                colmap.import_images(tmp, image_dir, names, cfg.camera_model, params)
-                chunk = 25
-                for k in progress(range(0, len(names), chunk), "sfm: SIFT features", total=-(-len(names) // chunk)):
-                    colmap.extract(tmp, image_dir, names[k:k + chunk], cfg.camera_model, params, cfg.max_features,
-                                   cfg.threads, cfg.first_octave, mask_dir=masks)
+                extract_frames(cfg, tmp, image_dir, names, params, masks, scaled)
             if colmap.image_names_in_db(tmp) != names:
                 raise StageError(f"{tmp}: images were imported out of frame order; sequential matching needs frame order")
             extra["extract_s"] = time.time() - t0

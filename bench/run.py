@@ -194,16 +194,14 @@ def _sfm_once(names, image_dir, work: Path, cfg, params, truth_centres, masks: P
 
     with colmap.log_to(work / "log"):
         t0 = time.perf_counter()
+        step = sfm.keyframe_step_for(cfg, len(names)) if ours else 1
         if ours:
-            colmap.import_images(db, image_dir, names, cfg.camera_model, params)
-            colmap.extract(db, image_dir, names, cfg.camera_model, params, cfg.max_features, cfg.threads, cfg.first_octave,
-                           mask_dir=masks)
+            sfm.extract_frames(cfg, db, image_dir, names, params, masks, sfm.scaled_frames(cfg, names, step, w, h))
         else:  # COLMAP's defaults: SIMPLE_RADIAL, focal guessed from the image size, first octave -1
             colmap.import_images(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0])
             colmap.extract(db, image_dir, names, "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2, h / 2, 0.0], 8192, 2, -1)
         phase_done("extract", time.perf_counter() - t0)
         t0 = time.perf_counter()
-        step = sfm.keyframe_step_for(cfg, len(names)) if ours else 1
         if ours:  # the stage's pairs and threads
             colmap.match_pairs(db, sorted(sfm.match_plan(cfg, names, step)), cfg.match_threads)
         else:
@@ -372,8 +370,10 @@ def sfm_mapping() -> dict:
     """Matching and mapping every frame (``keyframe_step = 1``: every sequential pair matched, every frame mapped,
     the configuration before keyframes) against the stage's default (``keyframe_step = 0``: keyframes as far apart
     as leaves ``min_keyframes`` of them, only the pairs ``sfm.match_plan`` gives them matched, the rest registered
-    by absolute pose), side by side on the same features of the first BENCH_MAP_FRAMES frames (default: all) of
-    seq0 and of sweep_5000 at seq0's length (``_bench_sequences``): seconds per frame by phase, pairs matched,
+    by absolute pose, those frames extracted from the scaled-down image, ``sfm.Config.register_max_image_size``),
+    side by side on the first BENCH_MAP_FRAMES frames (default: all) of seq0 and of sweep_5000 at seq0's length
+    (``_bench_sequences``); ``default_full_size`` is the default mapped on every frame's full-size features, the
+    scaled extraction's share of the difference. Seconds per frame by phase, pairs matched,
     registered fraction, camera error against the truth, the focal length's error. ``map_speedup`` is the ratio of
     the mapping's seconds per frame and ``sfm_speedup`` that of extraction, matching and mapping together, each the
     worse of the two sequences; a sequence short enough to map every frame by default has 1.0. COLMAP's defaults
@@ -399,16 +399,22 @@ def sfm_mapping() -> dict:
         hfov, _ = sfm.focal_prior(cfg, p.layout, W, H)
         params = sfm.camera_params(cfg, W, H, hfov)
         row = {"frames": len(names)}
+        step = sfm.keyframe_step_for(cfg, len(names))
+        scaled = sfm.scaled_frames(cfg, names, step, W, H)
         with tempfile.TemporaryDirectory() as d, colmap.log_to(Path(d) / "log"):
-            features = Path(d) / "features.db"
-            t0 = time.perf_counter()
-            colmap.import_images(features, p.layout.images, names, cfg.camera_model, params)
-            colmap.extract(features, p.layout.images, names, cfg.camera_model, params, cfg.max_features, cfg.threads,
-                           cfg.first_octave, mask_dir=_stage_masks(p.layout, names, W, H, Path(d) / "masks"))
-            extract = time.perf_counter() - t0
+            masks = _stage_masks(p.layout, names, W, H, Path(d) / "masks")
+
+            def extracted(label: str, small: list[str]) -> tuple[Path, float]:
+                db = Path(d) / f"features-{label}.db"
+                t0 = time.perf_counter()
+                sfm.extract_frames(cfg, db, p.layout.images, names, params, masks, small)
+                _phase_done(seq, f"extract ({label}, {len(small)} frames scaled)", time.perf_counter() - t0, len(names))
+                return db, time.perf_counter() - t0
+
+            full, extract = extracted("full_size", [])
             row["extract_s_per_frame"] = round(extract / len(names), 4)
 
-            def mapped(label: str, step: int) -> dict:
+            def mapped(label: str, step: int, features: Path, extract: float) -> dict:
                 c = dataclasses.replace(cfg, keyframe_step=step)
                 db = Path(d) / f"{label}.db"
                 shutil.copyfile(features, db)
@@ -421,7 +427,8 @@ def sfm_mapping() -> dict:
                 rec, centres = _map_and_register(c, db, p.layout.images, Path(d) / label, names, step)
                 dt = time.perf_counter() - t0
                 _phase_done(seq, f"map ({label})", dt, len(names))
-                row = {"keyframe_step": step, "pairs": len(plan), "match_s_per_frame": round(match / len(names), 4),
+                row = {"keyframe_step": step, "pairs": len(plan), "extract_s_per_frame": round(extract / len(names), 4),
+                       "match_s_per_frame": round(match / len(names), 4),
                        "map_s_per_frame": round(dt / len(names), 4),
                        "sfm_s_per_frame": round((extract + match + dt) / len(names), 4),
                        "registered_fraction": round(len(centres) / len(names), 4)}
@@ -430,9 +437,14 @@ def sfm_mapping() -> dict:
                     row["focal_error_pct"] = round(100 * (next(iter(rec.cameras.values())).params[0] / fx - 1), 3)
                 return row
 
-            row["every_frame"] = mapped("every_frame", 1)
-            step = sfm.keyframe_step_for(cfg, len(names))
-            row["default"] = mapped("default", step) if step > 1 else row["every_frame"]
+            row["every_frame"] = mapped("every_frame", 1, full, extract)
+            if scaled:  # the default's own features, and its keyframes on the full-size ones beside it
+                small, extract_small = extracted("default", scaled)
+                row["default_full_size"] = mapped("default_full_size", step, full, extract)
+                row["default"] = mapped("default", step, small, extract_small)
+            else:
+                row["default"] = mapped("default", step, full, extract) if step > 1 else row["every_frame"]
+            row["default"]["frames_extracted_scaled"] = len(scaled)
         for k in ("map", "sfm"):
             row[f"{k}_speedup"] = round(row["every_frame"][f"{k}_s_per_frame"] / row["default"][f"{k}_s_per_frame"], 2)
         out[seq] = row

@@ -374,21 +374,31 @@ def test_keyframes_map_a_quarter_and_register_the_rest_by_absolute_pose(tiny_bui
         _sfm_with(tiny_build, tmp_path, {"keyframe_step": -1})
 
 
-def test_keyframes_that_do_not_hold_map_every_frame_after_matching_the_missing_pairs(tiny_build, tmp_path):
+@pytest.mark.parametrize("scaled", [0, 320])
+def test_keyframes_that_do_not_hold_map_every_frame_after_matching_the_missing_pairs(tiny_build, tmp_path, scaled):
     """Where too few frames register to the keyframes (here a bar of 101 %, which none can meet), the stage matches
-    the pairs of two non-keyframes as well, on a copy of the keyframes' matches, and maps every frame."""
+    the pairs of two non-keyframes as well, on a copy of the keyframes' matches, and maps every frame. Where the
+    non-keyframes were extracted from the scaled-down image (``register_max_image_size``), every frame is
+    extracted at full size again first, and all its pairs are matched on those features."""
     from aatrack_build import colmap
     from aatrack_build.sfm import Config, match_plan
 
     _copy(tiny_build, tmp_path)
-    p = _sfm_with(tiny_build, tmp_path, {"keyframe_step": 4, "keyframes_min_registered": 1.01})
+    p = _sfm_with(tiny_build, tmp_path, {"keyframe_step": 4, "keyframes_min_registered": 1.01,
+                                         "register_max_image_size": scaled})
     report = json.loads((p.layout.sfm / "report.json").read_text())
     names = schema.read_parquet(p.layout.frames, "frames").to_pydict()["image_name"]
     plan = match_plan(Config(), names, 4) | match_plan(Config(), names, 1)
     assert report["keyframes"] == 40 and report["registered_by_absolute_pose"] == 0 and report["registered"] == 40
-    assert report["matched_pairs"] == len(plan)
-    held = [colmap.matched_pairs(db) for db in p.layout.cache("sfm").glob("matches-*.db")]
+    assert report["matched_pairs"] == len(plan) and report["frames_extracted_scaled"] == 0
+    cache = p.layout.cache("sfm")
+    held = [colmap.matched_pairs(db) for db in cache.glob("matches-*.db")]
     assert plan in held and match_plan(Config(), names, 4) in held
+    counts = [colmap.feature_counts(db) for db in cache.glob("features-*.db")]
+    if scaled:  # the keyframes' features the same in both, the others fewer from the scaled-down image
+        (small, full) = sorted(counts, key=lambda c: sum(c.values()))
+        assert all(small[n] == full[n] for n in names[::4])
+        assert sum(small[n] for n in names[1::4]) < 0.8 * sum(full[n] for n in names[1::4])
 
 
 def test_a_frame_with_too_few_features_is_extracted_again_from_the_image_doubled(tiny_build, tmp_path):

@@ -96,14 +96,30 @@ def test_too_few_registered_frames_is_explicit(tiny_copy):
 
 
 def test_frames_registered_to_the_keyframes_are_adjusted_with_the_model(tiny_copy):
-    """tiny with every second frame mapped, the other 20 registered by absolute pose and then adjusted with the
-    model (``final_ba_iterations``): every frame is in the written model with observations of its own, and the
-    poses hold the reconstruction bars against the truth."""
-    p = tiny_copy({"sfm": {"keyframe_step": 2, "final_ba_iterations": 1, "final_ba_max_observations": 80}})
+    """tiny with every second frame mapped, the other 20 extracted from the image scaled to 320 px wide
+    (``register_max_image_size``), registered by absolute pose and then adjusted with the model
+    (``final_ba_iterations``): their keypoints are in the frame's pixels and none in a vehicle's box; every frame
+    is in the written model with observations of its own, and the poses hold the reconstruction bars against the
+    truth."""
+    from aatrack_build import vehicle_mask
+
+    p = tiny_copy({"sfm": {"keyframe_step": 2, "final_ba_iterations": 1, "final_ba_max_observations": 80,
+                           "register_max_image_size": 320}})
     p.run(until="cloud")
     report = json.loads((p.layout.sfm / "report.json").read_text())
     timing = json.loads((p.layout.sfm / "timing.json").read_text())["timing_s"]
     assert report["keyframes"] == 20 and report["registered_by_absolute_pose"] >= 18 and "final_ba_s" in timing
+    assert report["frames_extracted_scaled"] == 20 and report["scaled_max_image_size"] == 320
+    fr = schema.read_parquet(p.layout.frames, "frames").to_pydict()
+    W, H, index = fr["width"][0], fr["height"][0], {n: i for i, n in enumerate(fr["image_name"])}
+    db = max(p.layout.cache("sfm").glob("matches-*.db"), key=lambda d: d.stat().st_mtime)  # this run's
+    with colmap.pycolmap.Database.open(str(db)) as d:
+        kp = {index[im.name]: d.read_keypoints(im.image_id)[:, :2] for im in d.read_all_images()}
+    boxes = vehicle_mask.boxes_by_frame(p.layout.detections, len(kp), vehicle_mask.Margin(0.0, 0.0), W, H)
+    for f, xy in kp.items():
+        assert xy[:, 0].max() > 0.9 * W and xy[:, 1].max() > 0.9 * H, f  # scaled back to the frame's pixels
+        assert not vehicle_mask.inside(boxes, np.full(len(xy), f), xy).any(), f
+    assert np.median([len(kp[f]) for f in kp if f % 2]) < 0.8 * np.median([len(kp[f]) for f in kp if f % 2 == 0])
     rec = colmap.read_model(p.layout.sfm / "model")
     assert rec.num_reg_images() == 40 and min(im.num_points3D for im in rec.images.values()) >= 30
     keys = set(sfm.keyframes(sorted(im.name for im in rec.images.values()), 2))
