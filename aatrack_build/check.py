@@ -261,7 +261,9 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 c.add(f"truth: {key}", True, None, lim, f"no occluded row in the truth; {k['occlusion_false_flags']} "
                       "rows flagged", enforce=t)
                 continue
-            why = quality.splits_text(k["why"]["splits"]) if key == "idf1" and "splits" in k["why"] else ""
+            why = ""
+            if key == "idf1" and "splits" in k["why"]:  # IDF1 missed: where it was lost
+                why = f"{quality.splits_text(k['why']['splits'])}; {quality.merges_text(k['why']['merges'])}"
             c.add(f"truth: {key}", k[key] >= lim, k[key], lim, why, enforce=t)
     pics = {}
     if di is not None and tr is not None and not c.failed():

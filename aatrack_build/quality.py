@@ -220,7 +220,8 @@ def tracks(layout: Layout) -> dict:
     # false flags are counted beside it
     f1 = 2 * tp / max(2 * tp + fp + fn, 1) if tp + fn else None
     occ_objects = {o for o in truth_moving if any(vis.get((o, f), 1) < 0.9 for f in range(10 ** 4) if (o, f) in vis)}
-    why = _why(layout, truth_moving, major, M, r, c, det_oid, of, tr)
+    moving = {o for o, mv in zip(objs["oid"], objs["moving"]) if mv}
+    why = _why(layout, truth_moving, major, M, r, c, det_oid, of, tr, moving)
     why["occlusion_false_flags_by_evidence"] = fp_by
     return {
         "idf1": ident["idf1"], "hota": ident["hota"], "moving_precision": precision, "moving_recall": recall,
@@ -280,14 +281,14 @@ def _pieces(t: np.ndarray, link_s: float, stitch_s: float, min_det: int) -> str:
             f"to {unseen:.1f} s between them (stitching bridges {stitch_s:g} s)")
 
 
-def _why(layout: Layout, truth_moving, major, M, r, c, det_oid, of, tr) -> dict:
+def _why(layout: Layout, truth_moving, major, M, r, c, det_oid, of, tr, moving) -> dict:
     """Where the tracks' figures lose against the truth, per cause (the sweep report's "why" for a miss).
 
     Moving recall: each missed object with its detections and how far it truly moved while detected, and whether
     its detections are in no kept track (dropped: too short, or too still for the moving rule; how its detections
     break into pieces, ``_pieces``) or in a track whose majority is another object. IDF1: the moving objects'
     detected boxes in no kept track, and those in a kept track matched to another identity (merges and
-    switches)."""
+    switches), and each track holding another object's boxes (``_merges``)."""
     from .tracks import Config as TracksConfig
 
     tc = TracksConfig()
@@ -328,7 +329,28 @@ def _why(layout: Layout, truth_moving, major, M, r, c, det_oid, of, tr) -> dict:
     matched = float(M[r, c].sum()) if M.size else 0.0
     return {"missed_moving": missed, "moving_boxes": total,
             "moving_boxes_in_no_track": total - in_tracks,
-            "moving_boxes_in_other_identity": int(in_tracks - matched)}
+            "moving_boxes_in_other_identity": int(in_tracks - matched),
+            "merges": _merges(tr, det_oid, moving)}
+
+
+def _merges(tr: dict, det_oid: list, moving: set) -> list[dict]:
+    """The tracks that hold another object's detected boxes besides their own (the object most of their boxes
+    are): per such track and other object, the boxes and their first and last frames, whether the truth has that
+    object move (``moving``; a parked one, or a box of no object, ``None``, costs the track's precision), most
+    boxes first."""
+    rows: dict[int, list] = {}
+    for t, f, src, d in zip(tr["track_id"], tr["frame"], tr["source"], tr["det_id"]):
+        if src == "detected":
+            rows.setdefault(t, []).append((det_oid[d], f))
+    out = []
+    for t, rs in rows.items():
+        own = _majority([o for o, _ in rs])
+        for o in sorted({o for o, _ in rs if o != own}, key=lambda o: (o is None, o or 0)):
+            fs = [f for x, f in rs if x == o]
+            out.append({"track": int(t), "object": own, "object_moving": own in moving, "other": o,
+                        "other_moving": o in moving,
+                        "boxes": len(fs), "frames": [int(min(fs)), int(max(fs))]})
+    return sorted(out, key=lambda x: -x["boxes"])
 
 
 def identity_splits(layout: Layout, m, cfg) -> list[dict]:
@@ -379,6 +401,25 @@ def splits_text(splits: list[dict], shown: int = 6) -> str:
                      for x in splits[:shown])
     more = f"; {len(splits) - shown} more" if len(splits) > shown else ""
     return f"{len(splits)} splits of moving objects between tracks, by the rule refusing the join ({head}): {each}{more}"
+
+
+def merges_text(merges: list[dict], shown: int = 4) -> str:
+    """``_merges`` in one line: the tracks holding the most boxes of another object."""
+    if not merges:
+        return "no track holds another object's boxes"
+
+    def name(o, mv):
+        return _object(o) + ("" if mv or o is None else ", not moving")
+
+    each = "; ".join(f"track {x['track']} ({name(x['object'], x['object_moving'])}) holds {x['boxes']} boxes of "
+                     f"{name(x['other'], x['other_moving'])}, frames "
+                     f"{x['frames'][0]}-{x['frames'][1]}" for x in merges[:shown])
+    more = f"; {len(merges) - shown} more" if len(merges) > shown else ""
+    return f"{len(merges)} times a track holds another object's boxes: {each}{more}"
+
+
+def _object(o) -> str:
+    return "no object" if o is None else f"object {o}"
 
 
 def _majority(xs: list):

@@ -152,10 +152,12 @@ def why_tracks(k: dict, misses: list[str]) -> dict[str, str]:
     if "IDF1" in misses:
         out["IDF1"] = (f"of {w['moving_boxes']} moving objects' boxes, {w['moving_boxes_in_no_track']} are in no kept "
                        f"track and {w['moving_boxes_in_other_identity']} in a track of another identity")
-        if "splits" in w:
-            from .quality import splits_text
+        from .quality import merges_text, splits_text
 
+        if "splits" in w:
             out["IDF1"] += "; " + splits_text(w["splits"])
+        if "merges" in w:
+            out["IDF1"] += "; " + merges_text(w["merges"])
     if "occlusion F1" in misses:
         ev = ", ".join(f"{e or 'none'} {n}" for e, n in sorted(w.get("occlusion_false_flags_by_evidence", {}).items()))
         fn = round(k["occlusion_true_rows"] * (1 - k["occlusion_recall"]))

@@ -104,6 +104,36 @@ def test_the_truth_breakdown_says_where_a_dropped_track_went(damaged):
     assert w1["moving_boxes"] == w0["moving_boxes"]
 
 
+def test_a_track_holding_two_objects_is_named_in_the_truth_breakdown(damaged):
+    """quality.tracks's "why" lists each track that holds another object's boxes: two tracks of tiny of different
+    objects, seen in disjoint frames, relabelled as one, show up as the first's track holding the second object's
+    detected boxes, between that object's first and last frames there."""
+    from collections import Counter
+
+    from aatrack_build import quality
+    from aatrack_core.layout import Layout
+
+    lay = Layout(damaged, "tiny")
+    tr = pq.read_table(lay.tracks).to_pydict()
+    det = pq.read_table(lay.detections).to_pydict()
+    of = pq.read_table(lay.truth / "object_frames.parquet").to_pydict()
+    det_oid = quality.detection_objects(of, det)
+    rows = {}
+    for t, f, src, d in zip(tr["track_id"], tr["frame"], tr["source"], tr["det_id"]):
+        rows.setdefault(t, []).append((f, det_oid[d] if src == "detected" else "-"))
+    own = {t: Counter(o for _, o in r if o != "-").most_common(1)[0][0] for t, r in rows.items()}
+    a, b = next((a, b) for a in sorted(rows) for b in sorted(rows) if own[a] != own[b]  # a keeps its majority
+                and sum(o == own[a] for _, o in rows[a]) > len(rows[b])
+                and not {f for f, _ in rows[a]} & {f for f, _ in rows[b]})
+    tr["track_id"] = [a if t == b else t for t in tr["track_id"]]
+    schema.write_parquet(tr, "tracks", lay.tracks)
+    merges = quality.tracks(lay)["why"]["merges"]
+    (m,) = [x for x in merges if x["track"] == a and x["other"] == own[b]]
+    got = [f for f, o in rows[b] if o == own[b]]
+    assert m["boxes"] == len(got) >= 5 and m["frames"] == [min(got), max(got)] and m["object"] == own[a], m
+    assert f"track {a} (object {own[a]}" in quality.merges_text(merges)
+
+
 def test_a_split_identity_names_the_stitching_rule_that_refused_the_join(damaged, cli):
     """The check's "why" for a missed IDF1 (quality.identity_splits): built with stitching allowed no gap, the tiny
     object hidden for 3.4 s comes apart into two tracks, IDF1 falls, and the split between its tracklets names the
