@@ -163,13 +163,15 @@ def detection_objects(of: dict, det: dict) -> list:
             zip(det["frame"], det["x"], det["y"], det["w"], det["h"])]
 
 
-def _truth_moving(objs: dict, det_oid: list) -> set:
-    """The truth's moving objects the tracks are scored on: those with at least 5 detected boxes."""
-    n_det: dict[int, int] = {}
-    for o in det_oid:
-        if o is not None:
-            n_det[o] = n_det.get(o, 0) + 1
-    return {o for o, mv in zip(objs["oid"], objs["moving"]) if mv and n_det.get(o, 0) >= 5}
+def _moving(objs: dict) -> set:
+    """The objects the truth has move."""
+    return {o for o, mv in zip(objs["oid"], objs["moving"]) if mv}
+
+
+def _truth_moving(moving: set, det_oid: list) -> set:
+    """The moving objects the tracks are scored on: those with at least 5 detected boxes."""
+    n_det = Counter(o for o in det_oid if o is not None)
+    return {o for o in moving if n_det[o] >= 5}
 
 
 def tracks(layout: Layout) -> dict:
@@ -182,7 +184,8 @@ def tracks(layout: Layout) -> dict:
     tr = schema.read_parquet(layout.tracks, "tracks").to_pydict()
     det_oid = detection_objects(of, det)
     vis = {(o, f): v for o, f, v in zip(of["oid"], of["frame"], of["visible_fraction"])}
-    truth_moving = _truth_moving(objs, det_oid)
+    moving = _moving(objs)
+    truth_moving = _truth_moving(moving, det_oid)
     # detected boxes of the moving objects per track (the moving selection and the why of the misses)
     tids = sorted(set(tr["track_id"]))
     gt = sorted(truth_moving)
@@ -220,7 +223,6 @@ def tracks(layout: Layout) -> dict:
     # false flags are counted beside it
     f1 = 2 * tp / max(2 * tp + fp + fn, 1) if tp + fn else None
     occ_objects = {o for o in truth_moving if any(vis.get((o, f), 1) < 0.9 for f in range(10 ** 4) if (o, f) in vis)}
-    moving = {o for o, mv in zip(objs["oid"], objs["moving"]) if mv}
     why = _why(layout, truth_moving, major, M, r, c, det_oid, of, tr, moving)
     why["occlusion_false_flags_by_evidence"] = fp_by
     return {
@@ -367,7 +369,7 @@ def identity_splits(layout: Layout, m, cfg) -> list[dict]:
     frames, det, cams, depth = T.stage_inputs(layout)
     _, pieces, ends, plausible = T.tracklet_pieces(cfg, layout, m, frames, det, cams, depth)
     det_oid = detection_objects(of, det)
-    truth_moving = _truth_moving(objs, det_oid)
+    truth_moving = _truth_moving(_moving(objs), det_oid)
     track_of = {d: t for t, src, d in zip(tr["track_id"], tr["source"], tr["det_id"]) if src == "detected"}
     fps = m.sample_rate_hz
     own: dict[int, list[int]] = {}  # object -> its tracklets (indices into pieces) in time order

@@ -408,8 +408,9 @@ def sfm_mapping() -> dict:
                 db = Path(d) / f"features-{label}.db"
                 t0 = time.perf_counter()
                 sfm.extract_frames(cfg, db, p.layout.images, names, params, masks, small)
-                _phase_done(seq, f"extract ({label}, {len(small)} frames scaled)", time.perf_counter() - t0, len(names))
-                return db, time.perf_counter() - t0
+                dt = time.perf_counter() - t0
+                _phase_done(seq, f"extract ({label}, {len(small)} frames scaled)", dt, len(names))
+                return db, dt
 
             full, extract = extracted("full_size", [])
             row["extract_s_per_frame"] = round(extract / len(names), 4)
