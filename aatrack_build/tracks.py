@@ -235,7 +235,16 @@ class Config:
     traffic_through_m: float = 4.5
     """... and the passer's path runs on at least this far (a car's length) before and after the place: it drove
     through and did not stop there (a track that ends at the place may be the still vehicle itself, before it
-    stopped)."""
+    stopped) ..."""
+    traffic_through_speed_ms: float = 3.0
+    """... or, on a side where it runs on less, its path begins (ends) there at this speed or more over its first
+    (last) second: it came into view (left it) at the place driving through, not from rest or to a stop. From rest a car covers at most half its acceleration in its first second, 1.5 m at a brisk 3 m/s^2, so a
+    vehicle starting off from the place reads 1.5 m/s or less; twice that is taken. 0 switches it off. Set from
+    that, not from data; the tracks stage rerun on 45 sweep builds and seq0/seq1, off -> 3 m/s: tune half (even
+    seeds) moving recall 6202 0.929 -> 1.0 and 6204 0.941 -> 1.0 (cars waiting where others came into the view),
+    held-out 5901 0.952 -> 1.0, IDF1 up on all three, moving precision the same everywhere; but the van it adds to
+    5901 carries three false flags at the 0.9 visible line (occlusion F1 0.902 -> 0.889, under the bar). 2 m/s gives
+    the same, 5 m/s loses 6204's car."""
     moving_min_time_s: float = 2.0
     """... or for this long in all: a car that waits for most of the time it is seen and then drives off (a quarter
     of a 16 s track is 4 s; sweep_5902's car waited 13 s, then drove 11 m). Chosen on the tune half (even seeds of
@@ -880,7 +889,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         c = int(np.bincount(cls[ids]).argmax())
         lane = None
         if not own:
-            lane = in_traffic(np.median(sm, axis=0), int(fr[0]), int(fr[-1]), passers, cfg)
+            lane = in_traffic(np.median(sm, axis=0), int(fr[0]), int(fr[-1]), passers, cfg, m.sample_rate_hz)
             if lane is None:
                 stationary.append({"detections": len(ids), "extent_m": extent, "median_speed_ms": float(np.median(sp)),
                                    "first_frame": int(fr[0]), "last_frame": int(fr[-1])})
@@ -1008,13 +1017,13 @@ def ground_motion(fr: np.ndarray, P: np.ndarray, fps: float, cfg: Config) -> tup
 
 
 def in_traffic(spot: np.ndarray, f0: int, f1: int, passers: list[tuple[np.ndarray, np.ndarray]],
-               cfg: Config) -> float | None:
+               cfg: Config, fps: float) -> float | None:
     """Is a vehicle that stood still while seen (frames ``f0``-``f1``, median ground position ``spot``) standing in
     a lane? It is when one of the ``passers`` (frames and smoothed ground path of each track that moved on its own)
     drove through its place at another time: two vehicles cannot stand in one place at once, so a place another
     vehicle drove through is road, not a parking bay. Within ``traffic_spot_m``, with the passer's path running on
-    ``traffic_through_m`` either side. Returns the lane's direction there (rad), the way the waiting vehicle faces,
-    or None."""
+    ``traffic_through_m`` either side, or coming into (leaving) the view there at ``traffic_through_speed_ms``.
+    Returns the lane's direction there (rad), the way the waiting vehicle faces, or None."""
     for fr, path in passers:
         if len(path) < 2:
             continue
@@ -1026,10 +1035,23 @@ def in_traffic(spot: np.ndarray, f0: int, f1: int, passers: list[tuple[np.ndarra
         run = np.r_[0.0, np.cumsum(np.sqrt(seg))]
         along = run[k] + t[k] * np.sqrt(seg[k])
         when = fr[k] + t[k] * (fr[k + 1] - fr[k])
-        if (d[k] <= cfg.traffic_spot_m and min(along, run[-1] - along) >= cfg.traffic_through_m
-                and not f0 <= when <= f1):
+        fast = cfg.traffic_through_speed_ms
+        through = all(run_on >= cfg.traffic_through_m or fast > 0 and _end_speed(fr, path, end, fps) >= fast
+                      for run_on, end in ((along, 0), (run[-1] - along, -1)))
+        if d[k] <= cfg.traffic_spot_m and through and not f0 <= when <= f1:
             return float(np.arctan2(ab[k, 1], ab[k, 0]))
     return None
+
+
+def _end_speed(fr: np.ndarray, path: np.ndarray, end: int, fps: float, seconds: float = 1.0) -> float:
+    """A smoothed path's speed (m/s) over its first (``end`` 0) or last (-1) ``seconds`` (its whole length where
+    shorter): 1 s, as the moving rule's ``moving_baseline_s``, over which a cast's jitter reads well under 1 m/s."""
+    base = max(int(round(seconds * fps)), 1)
+    if end == 0:
+        a, b = 0, min(int(np.searchsorted(fr, fr[0] + base)), len(fr) - 1)
+    else:
+        a, b = max(int(np.searchsorted(fr, fr[-1] - base, side="right")) - 1, 0), len(fr) - 1
+    return float(np.linalg.norm(path[b] - path[a]) / (fr[b] - fr[a]) * fps) if fr[b] > fr[a] else 0.0
 
 
 def _moving_median(t: np.ndarray, v: np.ndarray, half: int) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from aatrack_build import cloud, tracks
@@ -349,14 +351,23 @@ def test_a_car_waiting_where_another_drove_through_is_in_traffic_and_faces_along
     fr = np.arange(40)
     lane = np.column_stack([np.linspace(-20, 20, 40), np.full(40, 0.3)])  # a car drove along y = 0.3, frames 0-39
     spot = np.array([2.0, 0.0])
-    yaw = tracks.in_traffic(spot, 60, 90, [(fr, lane)], cfg)  # one stands there later
+    fps = 5.0  # the passer at 5.1 m/s
+    yaw = tracks.in_traffic(spot, 60, 90, [(fr, lane)], cfg, fps)  # one stands there later
     assert yaw is not None and abs(np.sin(yaw)) < 1e-9
     # while the passer drove through it: two vehicles in one place, one track is wrong
-    assert tracks.in_traffic(spot, 10, 30, [(fr, lane)], cfg) is None
+    assert tracks.in_traffic(spot, 10, 30, [(fr, lane)], cfg, fps) is None
     # a bay beside the lane: the footprints do not overlap
-    assert tracks.in_traffic(np.array([2.0, 2.5]), 60, 90, [(fr, lane)], cfg) is None
-    # a path that ends at the spot may be the waiting car itself, before it stopped
-    assert tracks.in_traffic(spot, 60, 90, [(fr[:23], lane[:23])], cfg) is None
+    assert tracks.in_traffic(np.array([2.0, 2.5]), 60, 90, [(fr, lane)], cfg, fps) is None
+    # a path that ends at the spot braking to a stop (3 m/s^2) may be the waiting car itself, before it stopped
+    t = np.arange(20) / fps
+    braking = np.column_stack([2.0 - 1.5 * (t[-1] - t) ** 2, np.full(20, 0.3)])
+    assert tracks.in_traffic(spot, 60, 90, [(fr[:20], braking)], cfg, fps) is None
+    # ... one that ends (begins) there at speed left (came into) the view there driving through
+    assert tracks.in_traffic(spot, 60, 90, [(fr[:23], lane[:23])], cfg, fps) is not None
+    assert tracks.in_traffic(spot, 60, 90, [(fr[:18], lane[22:])], cfg, fps) is not None
+    # ... unless that is switched off: a car's length either side is then needed
+    off = dataclasses.replace(cfg, traffic_through_speed_ms=0.0)
+    assert tracks.in_traffic(spot, 60, 90, [(fr[:23], lane[:23])], off, fps) is None
 
 
 def test_a_box_centre_is_cast_at_its_class_s_middle_height():
