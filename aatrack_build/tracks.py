@@ -113,6 +113,21 @@ class Config:
     stitch_max_unexplained_frac: float = 0.2
     """... and at most this fraction of the gap's frames (plus one) would have shown the object in plain view:
     well inside the image, big enough to detect and not behind structure in the depth map."""
+    stitch_hidden_any_gap: bool = True
+    """A gap longer than ``stitch_max_s`` may still be joined where the vehicle drove into it and out of it (both
+    ends at ``stitch_heading_min_speed_ms`` or faster) and, moving straight across it, it would have stayed in the
+    view in every frame (inside the image and big enough to detect), behind structure but for the veto's
+    ``stitch_max_unexplained_frac``: a vehicle that was in the view all along and hidden by the canopy or building
+    in front of it could not have been anywhere else, however long it waited there. ``stitch_max_s`` bounds the
+    gaps where it may have left the view, and a look-alike may come back in its place. Both ends driving keeps a
+    parked car's tracklet out of such a join (a car driving under a canopy and a parked car coming out from under
+    it). The tracks stage rerun on 45 sweep builds and seq0/seq1, without -> with: tune half (even seeds) bars
+    missed 20 -> 19 (5006 moving recall 0.926 -> 1.0), pooled occlusion F1 0.906 -> 0.912, mean IDF1 0.959 ->
+    0.961 (5902 0.970 -> 0.978 and occlusion F1 0.753 -> 0.826, but 6004's occlusion F1 0.923 -> 0.906); held-out
+    half 24 -> 23 (6203 IDF1 0.938 -> 0.990), 0.912 -> 0.917, 0.938 -> 0.941; seq0 IDF1 0.982 -> 0.983, moving
+    recall 1.0 -> 0.985 (one car's tracklet joined to another's). A bound of 15 s gives the same but for 5902; 30 s
+    the same as none. Without the driving ends, parked cars were joined to moving ones: held-out 5901 IDF1 0.973 ->
+    0.956, tune half 6006 0.994 -> 0.948 and 5806 0.957 -> 0.937 (both under the bar)."""
     stitch_standing_any_gap: bool = True
     """Two tracklets that both stand still in one place (``_standing_pair``: each spans less than the moving
     rule's ``moving_min_extent_m``, and their median positions lie that close) may be joined across a gap of any
@@ -237,14 +252,14 @@ class Config:
     through and did not stop there (a track that ends at the place may be the still vehicle itself, before it
     stopped) ..."""
     traffic_through_speed_ms: float = 3.0
-    """... or, on a side where it runs on less, its path begins (ends) there at this speed or more over its first
-    (last) second: it came into view (left it) at the place driving through, not from rest or to a stop. From rest a car covers at most half its acceleration in its first second, 1.5 m at a brisk 3 m/s^2, so a
-    vehicle starting off from the place reads 1.5 m/s or less; twice that is taken. 0 switches it off. Set from
-    that, not from data; the tracks stage rerun on 45 sweep builds and seq0/seq1, off -> 3 m/s: tune half (even
-    seeds) moving recall 6202 0.929 -> 1.0 and 6204 0.941 -> 1.0 (cars waiting where others came into the view),
-    held-out 5901 0.952 -> 1.0, IDF1 up on all three, moving precision the same everywhere; but the van it adds to
-    5901 carries three false flags at the 0.9 visible line (occlusion F1 0.902 -> 0.889, under the bar). 2 m/s gives
-    the same, 5 m/s loses 6204's car."""
+    """... or, on a side where it runs on less, its path begins (ends) there at this speed or more over its first (last)
+    second: it came into view (left it) at the place driving through, not from rest or to a stop. From rest a car covers
+    at most half its acceleration in its first second, 1.5 m at a brisk 3 m/s^2, so a vehicle starting off from the
+    place reads 1.5 m/s or less; twice that is taken. 0 switches it off. Set from that, not from data; the tracks stage
+    rerun on 45 sweep builds and seq0/seq1, off -> 3 m/s: tune half (even seeds) moving recall 6202 0.929 -> 1.0 and
+    6204 0.941 -> 1.0 (cars waiting where others came into the view), held-out 5901 0.952 -> 1.0, IDF1 up on all three,
+    moving precision the same everywhere; but the van it adds to 5901 carries three false flags at the 0.9 visible line
+    (occlusion F1 0.902 -> 0.889, under the bar). 2 m/s gives the same, 5 m/s loses 6204's car."""
     moving_min_time_s: float = 2.0
     """... or for this long in all: a car that waits for most of the time it is seen and then drives off (a quarter
     of a 16 s track is 4 s; sweep_5902's car waited 13 s, then drove 11 m). Chosen on the tune half (even seeds of
@@ -620,9 +635,10 @@ def _detectable(full: np.ndarray, drawn: np.ndarray, cfg: Config, W: int, H: int
 
 
 def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls: int, cams: "Cameras",
-                           depth: DepthMaps, cfg: Config, W: int, H: int) -> int:
+                           depth: DepthMaps, cfg: Config, W: int, H: int) -> tuple[int, int]:
     """Frames strictly between f1 and f0 where an object moving straight from p1 to p0 would have been in plain
-    view (well inside the image, big enough to detect, no structure in front of it) and yet was not detected.
+    view (well inside the image, big enough to detect, no structure in front of it) and yet was not detected, and
+    those where it would have been out of view (outside the image or too small to detect).
 
     A path that turns from one end's heading to the other's (a cubic Hermite curve, each tangent as long as the
     chord) in place of the chord was measured and not kept (the tracks stage of 45 sweep builds and seq0/seq1
@@ -633,7 +649,7 @@ def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls
     dims = CLASS_DIMS.get(cls, CLASS_DIMS[1])
     d = p0 - p1
     yaw = float(np.arctan2(d[1], d[0])) if np.linalg.norm(d) > 0.1 else 0.0
-    n = 0
+    n = out = 0
     for f in range(f1 + 1, f0):
         if not cams.ok[f]:
             continue
@@ -642,11 +658,12 @@ def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls
         if zc <= 0:
             continue
         if not _detectable(box, _clip(box, W, H), cfg, W, H):
+            out += 1
             continue  # out of view or too small to be detected: the gap is explained
         if occluded_fraction(depth, cams, f, xy, yaw, dims, cfg) >= cfg.depth_min_fraction:
             continue  # behind structure: the gap is explained
         n += 1
-    return n
+    return n, out
 
 
 def cut_centre_errors(groups: list[list[int]], det: dict, cams: Cameras, fps: float, cfg: Config) -> np.ndarray:
@@ -751,13 +768,16 @@ def tracklet_ends(g: list[int], det: dict, xy: np.ndarray, colour: np.ndarray, c
 
 def join_cost(A: dict, B: dict, cfg: Config, fps: float, plausible=None) -> tuple[float | None, str]:
     """The cost of joining tracklet ``A``'s end to ``B``'s start (``tracklet_ends``), or None and the rule that
-    refuses it: "overlap", "gap" (hidden longer than ``stitch_max_s``), "class", "heading" (``_forward``), "stands
-    elsewhere" (``_stays``), "speed", "colour" or "in plain view" (``plausible``'s veto, tested last: it ray-casts)."""
+    refuses it: "overlap", "gap" (hidden longer than ``stitch_max_s``, where ``stitch_hidden_any_gap`` does not
+    allow it), "class", "heading" (``_forward``), "stands elsewhere" (``_stays``), "speed", "colour" or "in plain
+    view" (``plausible``'s veto, ``gap_veto``, tested last: it ray-casts)."""
     dt = B["f0"] - A["f1"]
     parked = cfg.stitch_standing_any_gap and _standing_pair(A, B, cfg)
     if dt < 1:
         return None, "overlap"
-    if dt > cfg.stitch_max_s * fps and not parked:
+    long_gap = dt > cfg.stitch_max_s * fps and not parked
+    drove = min(A["v1"], B["v0"]) >= cfg.stitch_heading_min_speed_ms  # into the cover and out of it
+    if long_gap and not (cfg.stitch_hidden_any_gap and plausible is not None and drove):
         return None, "gap"
     if A["cls"] != B["cls"]:
         return None, "class"
@@ -776,8 +796,9 @@ def join_cost(A: dict, B: dict, cfg: Config, fps: float, plausible=None) -> tupl
         return None, "speed"
     if dc > cfg.stitch_max_colour:
         return None, "colour"
-    if plausible is not None and not plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"])):
-        return None, "in plain view"
+    if plausible is not None and not plausible(A["p1"], B["p0"], int(A["f1"]), int(B["f0"]), int(A["cls"]),
+                                               long_gap):
+        return None, "gap" if long_gap else "in plain view"
     wait = 0.0 if parked else dt / (cfg.stitch_max_s * fps)  # a standing car's wait is no evidence
     return dv / cfg.stitch_speed_slack_ms + dc / cfg.stitch_max_colour + wait, ""
 
@@ -813,19 +834,28 @@ def _forward(chord: np.ndarray, heading: np.ndarray, speed: float, cfg: Config) 
     return c >= np.cos(np.deg2rad(cfg.stitch_max_turn_deg))
 
 
+def gap_veto(cams: Cameras, depth: DepthMaps, cfg: Config, W: int, H: int):
+    """Stitching's veto: ``plausible(a_end_xy, b_start_xy, f_end, f_start, cls, in_view=False)`` is False where the
+    object, moving straight across the gap, would have been in plain view in too many of its frames
+    (``stitch_max_unexplained_frac``), or, with ``in_view``, out of the view in any of them
+    (``unexplained_gap_frames``)."""
+
+    def plausible(p1, p0, f1, f0, c, in_view=False):
+        n_vis, n_out = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
+        return n_vis <= cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1 and not (in_view and n_out)
+
+    return plausible
+
+
 def tracklet_pieces(cfg: Config, layout: Layout, m: mf.Manifest, frames: dict, det: dict, cams: Cameras,
                     depth: DepthMaps) -> tuple[list[list[int]], list[list[int]], list[dict], object]:
     """Linking's tracklets (detection ids; ``det["_xy"]`` gets each box's ground position), those of two or more
-    detections that stitching joins, their ``tracklet_ends`` and the veto ``join_cost`` takes."""
+    detections that stitching joins, their ``tracklet_ends`` and the veto ``join_cost`` takes (``gap_veto``)."""
     W, H = frames["width"][0], frames["height"][0]
     _, image_dir = mf.input_paths(m, layout)
     colour = box_colours(frames, det, image_dir)
     groups = link(len(frames["frame"]), cams, det, cfg, m.sample_rate_hz, colour)
-
-    def plausible(p1, p0, f1, f0, c):
-        n_vis = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
-        return n_vis <= cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1
-
+    plausible = gap_veto(cams, depth, cfg, W, H)
     pieces = [g for g in groups if len(g) >= 2]
     err = cut_centre_errors(pieces, det, cams, m.sample_rate_hz, cfg)
     ends = [tracklet_ends(g, det, det["_xy"], colour, cfg, m.sample_rate_hz, err) for g in pieces]

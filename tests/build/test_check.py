@@ -148,7 +148,8 @@ def test_a_split_identity_names_the_stitching_rule_that_refused_the_join(damaged
     whole = {(w["oid"], tuple(w["frames"])) for w in quality.identity_splits(lay, m, tracks.Config())}
     idf1 = json.loads(lay.quality.read_text())["truth"]["tracks"]["idf1"]
     man = damaged / "tiny.toml"
-    man.write_text(Path(m.path).read_text() + "\n[stages.tracks]\nstitch_max_s = 0.0\nstitch_standing_any_gap = false\n")
+    man.write_text(Path(m.path).read_text() + "\n[stages.tracks]\nstitch_max_s = 0.0\nstitch_standing_any_gap = false\n"
+                   "stitch_hidden_any_gap = false\n")
     code, err, _ = cli("build", man, "--root", damaged)
     assert code == 0, err
     q = json.loads(lay.quality.read_text())

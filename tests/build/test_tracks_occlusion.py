@@ -1,8 +1,11 @@
 """The hidden-fraction estimate behind the tracks stage's depth evidence, on a hand-made scene.
 
 A nadir camera 50 m above a car (4.4 m long, along x); a wall of structure 10 m above the ground covers every
-pixel left of the principal point (ground x < 0), so exactly the car's half with x < 0 is hidden.
+pixel left of the principal point (ground x < 0), so exactly the car's half with x < 0 is hidden. Stitching's veto
+on a band of canopy seen by the same camera.
 """
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -86,3 +89,48 @@ def test_a_bus_cut_by_the_image_edge_is_placed_from_its_whole_box_not_under_the_
     hidden = [tracks.occluded_fraction(depth, cams, last, xy, yaw, bus, cfg) for xy in (det["_xy"][last], whole[last])]
     assert np.linalg.norm(det["_xy"][last] - centres[last]) > 1.0 > np.linalg.norm(whole[last] - centres[last])
     assert hidden[0] > cfg.depth_min_fraction > hidden[1]
+
+
+class _Band:
+    """A canopy band 10 m up over ground -10 m < x < 10 m, as the nadir cameras 50 m up see it from x = 0 (or
+    none)."""
+
+    def __init__(self, there: bool = True):
+        self.there = there
+
+    def grid(self, f):
+        gh, gw = H // S, W // S
+        structure = np.zeros((gh, gw), bool)
+        structure[:, (W // 2 - 100) // S:(W // 2 + 100) // S] = self.there  # 10 px per metre on the ground
+        return {"depth": np.full((gh, gw), 40.0, np.float32), "structure": structure,
+                "valid": np.ones((gh, gw), bool), "stride": S}
+
+
+def test_a_car_behind_structure_longer_than_the_stitching_gap_is_joined_not_one_that_left_the_view():
+    """A hover over the band; a car at 2 m/s along y = 0 is hidden under it for 10 s (x from -10 to 10 m)."""
+    cfg, fps, n = tracks.Config(), 5.0, 150
+    x = -30.0 + 2.0 * np.arange(n) / fps
+    seen = np.flatnonzero(np.abs(x) >= 10.0)
+    a, b = [int(i) for i in seen if x[i] < 0], [int(i) for i in seen if x[i] > 0]
+    assert (b[0] - a[-1]) / fps > cfg.stitch_max_s
+    det = {"frame": list(range(n)), "class_id": [1] * n}
+    xy, colour = np.column_stack([x, np.zeros(n)]), np.zeros((n, 3))
+
+    def cams(away=()):  # frames in ``away`` look at x = 200 m instead
+        return tracks.Cameras({"registered": [True] * n, "qvec": [[0.0, 1.0, 0.0, 0.0]] * n,
+                               "tvec": [[-200.0 if k in away else 0.0, 0.0, 50.0] for k in range(n)],
+                               "fx": [500.0] * n, "fy": [500.0] * n, "cx": [W / 2] * n, "cy": [H / 2] * n})
+
+    def stitched(cfg, veto, pieces=(a, b)):
+        return tracks.stitch(list(pieces), det, xy, colour, cfg, fps, veto) == [a + b]
+
+    veto = tracks.gap_veto(cams(), _Band(), cfg, W, H)
+    assert stitched(cfg, veto)
+    assert not stitched(dataclasses.replace(cfg, stitch_hidden_any_gap=False), veto)
+    # no band: it would have been in plain view
+    assert not stitched(cfg, tracks.gap_veto(cams(), _Band(False), cfg, W, H))
+    # the view turned away for part of the gap: it may have gone anywhere, and a look-alike come back
+    assert not stitched(cfg, tracks.gap_veto(cams(range(70, 80)), _Band(), cfg, W, H))
+    # a car standing at the band's far side is not the one that drove under it
+    xy[b] = [10.5, 0.0]
+    assert not stitched(cfg, veto)
