@@ -147,12 +147,16 @@ class Config:
     init_min_tri_angle_deg: float = 4.0
     """Triangulation angle the initial pair needs (COLMAP default 16: a drone's small baselines fail that twice and
     COLMAP searches all pairs again each time; 4 saves about 30 s per sequence)."""
-    max_horizon_tilt_deg: float = 2.0
+    max_horizon_tilt_deg: float = 1.0
     """A model whose cameras' x axes lie further than this (RMS) from one plane is bent (``horizon_tilt``), and the
     stage maps it again from other initial pairs (``reinit_pairs``), keeping the most level model. A gimbal holds the
-    horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``); the models of the first,
-    sixth and seventh sweeps' 24 variants and seq0/seq1 lie 0.03-0.90 degrees from level (median 0.25; the 0.90 is
-    5807, a forward pass), so none of them is mapped again. A nearly planar scene seen from two nearby frames gives a
+    horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``): twice that is taken. The
+    models of the first and sixth to eleventh sweeps' variants and seq0/seq1 (55 builds) lie 0.03-0.90 degrees from
+    level (median 0.25; the 0.90 is 5807, a forward pass), so none of them is mapped again, but one: the eleventh
+    sweep's 6300 (tune half, a hover at 40 m over a parking lot, 47 degrees below the horizon) mapped 1.30 degrees
+    from level, with its points spread 45 m about the ground, and the cloud stage stopped on a plane through the
+    cameras. Mapped again (the value was 2.0 before), it reads 0.13 % of the path in camera error against 0.80 %, and
+    builds: every bar held but scale (5.3 %) and ground AbsRel (4.9 %). A nearly planar scene seen from two nearby frames gives a
     homography with two poses, and the mapper's own initial pair (frames 81 and 97, 16 frames apart) can be the
     wrong one: on UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130
     degrees in all) where the video's horizon hardly moves, 14.5 degrees from level. Neither the focal length (fixed at 60, 70,
