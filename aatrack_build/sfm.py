@@ -150,22 +150,22 @@ class Config:
     max_horizon_tilt_deg: float = 1.0
     """A model whose cameras' x axes lie further than this (RMS) from one plane is bent (``horizon_tilt``), and the
     stage maps it again from other initial pairs (``reinit_pairs``), keeping the most level model. A gimbal holds the
-    horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``): twice that is taken. The
-    models of the first and sixth to eleventh sweeps' variants and seq0/seq1 (55 builds) lie 0.03-0.90 degrees from
-    level (median 0.25; the 0.90 is 5807, a forward pass), so none of them is mapped again, but one: the eleventh
-    sweep's 6300 (tune half, a hover at 40 m over a parking lot, 47 degrees below the horizon) mapped 1.30 degrees
-    from level, with its points spread 45 m about the ground, and the cloud stage stopped on a plane through the
-    cameras. Mapped again (the value was 2.0 before), it reads 0.13 % of the path in camera error against 0.80 %, and
-    builds: every bar held but scale (5.3 %) and ground AbsRel (4.9 %). A nearly planar scene seen from two nearby frames gives a
-    homography with two poses, and the mapper's own initial pair (frames 81 and 97, 16 frames apart) can be the
-    wrong one: on UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130
-    degrees in all) where the video's horizon hardly moves, 14.5 degrees from level. Neither the focal length (fixed at 60, 70,
-    80 or 90 degrees wide), far points (triangulation angles down to 0.01 degree) nor the principal point straightened
-    it; initial pairs 128 frames apart did (0.36-0.47 degrees). Where a refined focal length still leaves every
-    model bent, the most level one is mapped again with the prior fixed, and the more level of the two is kept
-    (UAV123 wakeboard7, water: 20.0 degrees at +65.9 %, 4.4 with the default fixed). Only models that register the
-    keyframes' bar of the subset compete. A camera with no level horizon (handheld, FPV) maps up to
-    ``reinit_pairs`` + 2 times for this: set it to 180 to map once."""
+    horizon level within about half a degree (``cloud.Config.horizon_roll_sigma_deg``): twice that is taken. The models
+    of the first and sixth to eleventh sweeps' variants and seq0/seq1 (55 builds) lie 0.03-0.90 degrees from level
+    (median 0.25; the 0.90 is 5807, a forward pass), so none of them is mapped again, but one: the eleventh sweep's 6300
+    (tune half, a hover at 40 m over a parking lot, 47 degrees below the horizon) mapped 1.30 degrees from level, with
+    its points spread 45 m about the ground, and the cloud stage stopped on a plane through the cameras. Mapped again
+    (the value was 2.0 before), it reads 0.13 % of the path in camera error against 0.80 %, and builds: every bar held
+    but scale (5.3 %) and ground AbsRel (4.9 %). A nearly planar scene seen from two nearby frames gives a homography
+    with two poses, and the mapper's own initial pair (frames 81 and 97, 16 frames apart) can be the wrong one: on
+    UAV123 truck4 the whole model then followed it, its cameras pitching up 0.55 degrees a frame (130 degrees in all)
+    where the video's horizon hardly moves, 14.5 degrees from level. Neither the focal length (fixed at 60, 70, 80 or 90
+    degrees wide), far points (triangulation angles down to 0.01 degree) nor the principal point straightened it;
+    initial pairs 128 frames apart did (0.36-0.47 degrees). Where a refined focal length still leaves every model bent,
+    the most level one is mapped again with the prior fixed, and the more level of the two is kept (UAV123 wakeboard7,
+    water: 20.0 degrees at +65.9 %, 4.4 with the default fixed). Only models that register the keyframes' bar of the
+    subset compete. A camera with no level horizon (handheld, FPV) maps up to ``reinit_pairs`` + 2 times for this: set
+    it to 180 to map once."""
     reinit_pairs: int = 3
     """How many other initial pairs a bent model is mapped from (``colmap.wide_pairs``: the verified pairs farthest
     apart with an essential or fundamental matrix, spread over the sequence), stopping at the first that is level."""
