@@ -127,7 +127,10 @@ class Config:
     half 24 -> 23 (6203 IDF1 0.938 -> 0.990), 0.912 -> 0.917, 0.938 -> 0.941; seq0 IDF1 0.982 -> 0.983, moving
     recall 1.0 -> 0.985 (one car's tracklet joined to another's). A bound of 15 s gives the same but for 5902; 30 s
     the same as none. Without the driving ends, parked cars were joined to moving ones: held-out 5901 IDF1 0.973 ->
-    0.956, tune half 6006 0.994 -> 0.948 and 5806 0.957 -> 0.937 (both under the bar)."""
+    0.956, tune half 6006 0.994 -> 0.948 and 5806 0.957 -> 0.937 (both under the bar). With no frame in plain view
+    allowed but one (instead of the veto's fraction), 5902's gain is lost and nothing else changes. It costs the
+    ray casts of the long gaps: stitching seq0 takes about 7 s instead of 1 s (31 long candidates, a median 122
+    frames of gap)."""
     stitch_standing_any_gap: bool = True
     """Two tracklets that both stand still in one place (``_standing_pair``: each spans less than the moving
     rule's ``moving_min_extent_m``, and their median positions lie that close) may be joined across a gap of any
@@ -634,11 +637,28 @@ def _detectable(full: np.ndarray, drawn: np.ndarray, cfg: Config, W: int, H: int
     return inside[2] * inside[3] >= cfg.gap_min_inside * full[2] * full[3] and min(drawn[2], drawn[3]) >= cfg.gap_min_box_px
 
 
+def gap_poses(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls: int, cams: "Cameras", cfg: Config, W: int,
+              H: int):
+    """Each registered frame strictly between f1 and f0 in which an object moving straight from p1 to p0 lies in
+    front of the camera: (frame, its ground position, yaw, class dimensions, whether it was in view: well inside
+    the image and big enough to detect). No ray is cast."""
+    dims = CLASS_DIMS.get(cls, CLASS_DIMS[1])
+    d = p0 - p1
+    yaw = float(np.arctan2(d[1], d[0])) if np.linalg.norm(d) > 0.1 else 0.0
+    for f in range(f1 + 1, f0):
+        if not cams.ok[f]:
+            continue
+        xy = p1 + d * (f - f1) / (f0 - f1)
+        box, zc = cams.box_of(f, xy, yaw, dims)
+        if zc > 0:
+            yield f, xy, yaw, dims, _detectable(box, _clip(box, W, H), cfg, W, H)
+
+
 def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls: int, cams: "Cameras",
-                           depth: DepthMaps, cfg: Config, W: int, H: int) -> tuple[int, int]:
+                           depth: DepthMaps, cfg: Config, W: int, H: int, stop_over: float = np.inf) -> int:
     """Frames strictly between f1 and f0 where an object moving straight from p1 to p0 would have been in plain
-    view (well inside the image, big enough to detect, no structure in front of it) and yet was not detected, and
-    those where it would have been out of view (outside the image or too small to detect).
+    view (well inside the image, big enough to detect, no structure in front of it) and yet was not detected;
+    counted only until they are more than ``stop_over``.
 
     A path that turns from one end's heading to the other's (a cubic Hermite curve, each tangent as long as the
     chord) in place of the chord was measured and not kept (the tracks stage of 45 sweep builds and seq0/seq1
@@ -646,24 +666,14 @@ def unexplained_gap_frames(p1: np.ndarray, p0: np.ndarray, f1: int, f0: int, cls
     -> 0.973, but seq0 0.982 -> 0.946, held-out 5001 0.951 -> 0.864, tune half 5004 0.971 -> 0.927 and 6204 moving
     recall 0.941 -> 0.882: the curve bulges where the two ends' headings disagree and explains joins the chord
     does not."""
-    dims = CLASS_DIMS.get(cls, CLASS_DIMS[1])
-    d = p0 - p1
-    yaw = float(np.arctan2(d[1], d[0])) if np.linalg.norm(d) > 0.1 else 0.0
-    n = out = 0
-    for f in range(f1 + 1, f0):
-        if not cams.ok[f]:
-            continue
-        xy = p1 + d * (f - f1) / (f0 - f1)
-        box, zc = cams.box_of(f, xy, yaw, dims)
-        if zc <= 0:
-            continue
-        if not _detectable(box, _clip(box, W, H), cfg, W, H):
-            out += 1
-            continue  # out of view or too small to be detected: the gap is explained
-        if occluded_fraction(depth, cams, f, xy, yaw, dims, cfg) >= cfg.depth_min_fraction:
-            continue  # behind structure: the gap is explained
-        n += 1
-    return n, out
+    n = 0
+    for f, xy, yaw, dims, seen in gap_poses(p1, p0, f1, f0, cls, cams, cfg, W, H):
+        # out of view or too small to be detected, or behind structure: the gap is explained
+        if seen and occluded_fraction(depth, cams, f, xy, yaw, dims, cfg) < cfg.depth_min_fraction:
+            n += 1
+            if n > stop_over:
+                break
+    return n
 
 
 def cut_centre_errors(groups: list[list[int]], det: dict, cams: Cameras, fps: float, cfg: Config) -> np.ndarray:
@@ -837,12 +847,14 @@ def _forward(chord: np.ndarray, heading: np.ndarray, speed: float, cfg: Config) 
 def gap_veto(cams: Cameras, depth: DepthMaps, cfg: Config, W: int, H: int):
     """Stitching's veto: ``plausible(a_end_xy, b_start_xy, f_end, f_start, cls, in_view=False)`` is False where the
     object, moving straight across the gap, would have been in plain view in too many of its frames
-    (``stitch_max_unexplained_frac``), or, with ``in_view``, out of the view in any of them
-    (``unexplained_gap_frames``)."""
+    (``stitch_max_unexplained_frac``, ``unexplained_gap_frames``), or, with ``in_view``, out of the view in any of
+    them (``gap_poses``)."""
 
     def plausible(p1, p0, f1, f0, c, in_view=False):
-        n_vis, n_out = unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H)
-        return n_vis <= cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1 and not (in_view and n_out)
+        if in_view and not all(seen for *_, seen in gap_poses(p1, p0, f1, f0, c, cams, cfg, W, H)):
+            return False  # tested first: it casts no ray
+        allowed = cfg.stitch_max_unexplained_frac * (f0 - f1 - 1) + 1
+        return unexplained_gap_frames(p1, p0, f1, f0, c, cams, depth, cfg, W, H, allowed) <= allowed
 
     return plausible
 
