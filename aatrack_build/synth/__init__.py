@@ -171,7 +171,24 @@ def effective(cfg: Config) -> Config:
         raise ValueError(f"[synth] variant must be 'fixed' or 'random', not {cfg.variant!r}")
     from dataclasses import replace
 
-    return replace(cfg, **draw(cfg.seed))
+    drawn = replace(cfg, **draw(cfg.seed))
+    return replace(drawn, scene_extent_m=max(drawn.scene_extent_m, forward_reach_m(drawn) + SCENE_EDGE_MARGIN_M))
+
+
+SCENE_EDGE_MARGIN_M = 19.0
+"""A forward pass's view centre stays this far inside the scene's edge at either end of the pass (the random
+scene's half size grows to keep it there). A pass's view centre runs (frames - 1) / 2 / fps * speed from the
+scene's centre each way, plus its side offset: at the sweep's 200 frames and the fastest draw (6 m/s, 12 m to the
+side) that is 131 m of the scene's 150, so every 200-frame variant keeps its scene; at 300 frames a pass at 5.5 m/s
+started 185 m out, over bare ground beyond the scene's texture, and its first 39 frames found no structure to map."""
+
+
+def forward_reach_m(cfg: Config) -> float:
+    """How far a forward pass's view centre gets from the scene's centre (0 for the other flights, which stay
+    within an orbit's radius or a hover's drift of it)."""
+    if cfg.flight != "forward":
+        return 0.0
+    return (cfg.frames - 1) / 2 / cfg.fps * cfg.speed_mps + cfg.offset_m
 
 
 def outputs(layout: Layout) -> list[Path]:

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from aatrack_build.synth import Config, World, draw, effective
+from aatrack_build.synth import SCENE_EDGE_MARGIN_M, Config, World, draw, effective
 from aatrack_build.synth.camera import FLIGHTS
 from aatrack_build.synth.families import FAMILIES, _Free
 from aatrack_build.synth.traffic import TYPES, clear_of
@@ -98,3 +98,14 @@ def test_random_variants_span_the_ranges_and_are_deterministic():
     assert a == effective(replace(SMALL, variant="random", seed=11))
     assert (a.frames, a.width) == (SMALL.frames, SMALL.width)  # what is not drawn is kept
     assert a != effective(replace(SMALL, variant="random", seed=12))
+
+
+def test_a_long_forward_pass_keeps_its_view_inside_the_scene():
+    seed = next(s for s in range(6400, 6500) if draw(s)["flight"] == "forward")
+    short = effective(replace(SMALL, variant="random", seed=seed, frames=200))
+    assert short.scene_extent_m == draw(seed)["scene_extent_m"]  # the sweep's 200 frames keep their scene
+    cfg = effective(replace(SMALL, variant="random", seed=seed, frames=400, width=64, height=36))
+    assert cfg.scene_extent_m > short.scene_extent_m
+    f = World(cfg).flight
+    reach = np.abs(f.targets[:, :2]).max()  # the view's centre, in the scene's square
+    assert reach <= cfg.scene_extent_m - SCENE_EDGE_MARGIN_M + 5.0  # the side wander: a few metres
