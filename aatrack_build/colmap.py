@@ -210,7 +210,10 @@ class MapOptions:
     defaults: bool = False
 
 
-def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_image=None) -> dict[int, pycolmap.Reconstruction]:
+def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_image=None,
+                    start_from: Path | None = None) -> dict[int, pycolmap.Reconstruction]:
+    """COLMAP's incremental mapping with these options; from the model in ``start_from`` (one model, no other
+    started) where given."""
     o = pycolmap.IncrementalPipelineOptions()
     if not opt.defaults:
         o.num_threads = opt.threads
@@ -241,6 +244,10 @@ def incremental_map(db: Path, image_dir: Path, out: Path, opt: MapOptions, on_im
     else:
         o.num_threads = opt.threads
     out.mkdir(parents=True, exist_ok=True)
+    if start_from is not None:
+        o.multiple_models = False
+        return pycolmap.incremental_mapping(db, image_dir, out, options=o, input_path=start_from,
+                                            next_image_callback=on_image)
     return pycolmap.incremental_mapping(db, image_dir, out, options=o, next_image_callback=on_image)
 
 
@@ -250,6 +257,78 @@ def largest(models: dict[int, pycolmap.Reconstruction]) -> tuple[pycolmap.Recons
         return None, []
     ranked = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
     return ranked[0], [r.num_reg_images() for r in ranked[1:]]
+
+
+def join_overlapping(models: dict[int, pycolmap.Reconstruction], min_common: int) -> dict[int, pycolmap.Reconstruction]:
+    """The models joined, largest first, into one where they share at least ``min_common`` registered frames: each is
+    brought into the growing model's frame by the similarity its shared frames' observations agree on (COLMAP's
+    alignment by reprojection), its other frames added at their poses and its points added to the model's, one point
+    where both triangulated the same feature. Keyed 0 (the joined model) and on for the models left apart. The
+    joined model is not adjusted here: ``incremental_map(start_from=...)`` goes on from it."""
+    ranked = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    if len(ranked) < 2:
+        return models
+    base, rest = pycolmap.Reconstruction(ranked[0]), ranked[1:]
+    while rest:
+        other = max(rest, key=lambda r: len(base.find_common_reg_image_ids(r)))
+        if not _join(base, other, min_common):
+            break
+        rest.remove(other)
+    return dict(enumerate([base, *rest]))
+
+
+def _join(into: pycolmap.Reconstruction, other: pycolmap.Reconstruction, min_common: int) -> bool:
+    """``other`` added to ``into`` (``join_overlapping``); False, and ``into`` untouched, where they share too few
+    frames or no similarity aligns them."""
+    common = [a for a, _ in into.find_common_reg_image_ids(other)]
+    if len(common) < min_common:
+        return False
+    sim = _pose_similarity(into, other, common)
+    if sim is None:
+        return False
+    other = pycolmap.Reconstruction(other)
+    other.transform(sim)
+    for iid in other.reg_image_ids():
+        if not into.exists_image(iid):
+            im = other.image(iid)
+            xy = np.array([p.xy for p in im.points2D], float).reshape(-1, 2)
+            into.add_image_with_trivial_frame(pycolmap.Image(name=im.name, keypoints=xy, camera_id=im.camera_id,
+                                                             image_id=iid), im.cam_from_world())
+    for p in other.points3D.values():
+        els = [(e.image_id, e.point2D_idx) for e in p.track.elements]
+        ids = sorted({into.image(i).points2D[j].point3D_id for i, j in els if into.image(i).points2D[j].has_point3D()})
+        free = [(i, j) for i, j in els if not into.image(i).points2D[j].has_point3D()]
+        if ids:  # the same feature triangulated in both: one point, observed in the frames of both
+            seen = {e.image_id for e in into.point3D(ids[0]).track.elements}
+            for i, j in free:
+                if i not in seen:
+                    into.add_observation(ids[0], pycolmap.TrackElement(i, j))
+                    seen.add(i)
+        elif len({i for i, _ in free}) >= 2:
+            track = pycolmap.Track()
+            for i, j in free:
+                track.add_element(i, j)
+            into.add_point3D(p.xyz, track, p.color)
+    return True
+
+
+def _pose_similarity(into: pycolmap.Reconstruction, other: pycolmap.Reconstruction, common: list[int]):
+    """The similarity that takes ``other``'s frame to ``into``'s from the poses of the frames both registered: the
+    rotation their orientations agree on, then scale and shift from their centres (a few frames along a straight
+    path fix no rotation about it by their centres alone). None where the centres do not span a baseline."""
+    Ra = [into.image(i).cam_from_world().rotation.matrix() for i in common]
+    Rb = [other.image(i).cam_from_world().rotation.matrix() for i in common]
+    u, _, vt = np.linalg.svd(sum(a.T @ b for a, b in zip(Ra, Rb)))
+    R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt  # other -> into: R_into^T R_other, averaged
+    Ca = np.array([into.image(i).projection_center() for i in common])
+    Cb = np.array([other.image(i).projection_center() for i in common]) @ R.T
+    da, db = Ca - Ca.mean(0), Cb - Cb.mean(0)
+    if float((db ** 2).sum()) <= 1e-12:
+        return None
+    scale = float((da * db).sum() / (db ** 2).sum())
+    if scale <= 0:
+        return None
+    return pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), Ca.mean(0) - scale * Cb.mean(0))
 
 
 def wide_pairs(db: Path, names: list[str], k: int) -> list[tuple[str, str]]:

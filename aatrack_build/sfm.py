@@ -253,6 +253,22 @@ class Config:
     every inlier: seq1 0.0144 -> 0.0141 (every inlier 0.0107) % in 20 s (49 s), sweep_5000 0.0158 -> 0.0154
     (0.0130) % in 27 s (41 s), held-out seed 5003 at 887 frames (a hover) 0.0252 -> 0.0191 (0.0194) % in 14 s (18 s);
     their 640 x 360 frames hold fewer inliers, so the cap trims less there."""
+    join_min_common_frames: int = 3
+    """Where the mapper leaves frames out (under ``keyframes_min_registered`` of them registered) and breaks the
+    sequence into models, models that registered at least this many of the same frames are joined into one
+    (``colmap.join_overlapping``: the similarity their shared frames' poses agree on; two frames fix one, a third
+    averages it), and mapping goes on from the joined model with COLMAP's own global adjustment (50 iterations, 5
+    rounds: the seams hold by a few frames) and, where the frames have GPS and altitude, those as pose priors: the
+    flight log places the pieces by construction. 0 keeps the largest model alone. A lawnmower survey's turn broke
+    the twelfth sweep's 6400 (300 frames, 38 m, 42 degrees below the horizon, turning at up to 9.5 degrees a frame):
+    the frames entering the view in the turn are seen from a metre apart and stay untriangulated, and the model
+    of frames 0-143 stopped; three more models held frames 139-166, 152-249 and 230-299. On the stage's matches
+    (a throwaway script), joined and mapped on: 300 of 300 frames, camera error 0.32 % of the path (without the
+    priors 0.71 %; with the stage's lighter global adjustment 0.75 %); the stage then builds it, and its check reads
+    0.31 % (the metric camera error, 2.8 % of the altitude, and scale, 2.2 %, miss their bars). Not kept there: COLMAP's absolute-pose
+    bar lowered to 15 inliers at 10 % (one model of frames 0-249, 7.5 % of the path: a wrong registration in the
+    turn); features from the doubled image (first octave -1, 1,670 a frame against 591: one model of 300 frames,
+    9.1 %); the pose priors without the join (the same break)."""
     keyframes_min_registered: float = 0.98
     """... the check's bar on the registered fraction."""
     seed: int = 0
@@ -346,10 +362,12 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         return db
     hfov, hfov_source = focal_prior(cfg, layout, W, H)
 
+    positions = _prior_positions(frames)
+
     def prepare(db: Path) -> int:
         """The camera prior and the pose priors the mapper reads from the database; returns the priors' count."""
         colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H, hfov))
-        return colmap.set_pose_priors(db, _prior_positions(frames) if cfg.pose_priors else {},
+        return colmap.set_pose_priors(db, positions if cfg.pose_priors else {},
                                       np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m]))
 
     with colmap.log_to(log):
@@ -361,7 +379,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         def map_with_prior(subset: list[str], init_pair: tuple[str, ...] = ()):
             """Map ``subset``; a refined focal length beyond the bound is rejected and the subset mapped again with
             the prior fixed."""
-            models = _map(cfg, db, image_dir, work / "maps", subset, len(names), cfg.refine_focal, init_pair)
+            models = _map(cfg, db, image_dir, work / "maps", subset, len(names), cfg.refine_focal, init_pair,
+                          positions)
             rec0, _ = colmap.largest(models)
             if cfg.refine_focal and rec0 is not None:
                 focal = float(next(iter(rec0.cameras.values())).params[0])
@@ -369,7 +388,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 if not lo <= focal <= hi:
                     info(f"  sfm: the refined focal length moved {100 * change:+.1f} % from the {hfov_source} prior "
                          f"({allowed}): mapping again with it fixed")
-                    return _map(cfg, db, image_dir, work / "maps", subset, len(names), False, init_pair), 100 * change
+                    return (_map(cfg, db, image_dir, work / "maps", subset, len(names), False, init_pair, positions),
+                            100 * change)
             return models, None
 
         def map_level(subset: list[str]):
@@ -409,7 +429,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                 change = 100 * (float(next(iter(rec0.cameras.values())).params[0]) / prior - 1)
                 info(f"  sfm: {bent()} with the focal length refined ({change:+.1f} %): mapping again with the "
                      f"{hfov_source} prior fixed")
-                level(_map(cfg, db, image_dir, work / "maps", subset, len(names), False, best[3] or ()), change,
+                level(_map(cfg, db, image_dir, work / "maps", subset, len(names), False, best[3] or (), positions),
+                      change,
                       best[3])
             return best[1:4]
 
@@ -742,20 +763,55 @@ def keyframes(names: list[str], step: int) -> list[str]:
 
 
 def _map(cfg: Config, db: Path, image_dir: Path, maps: Path, subset: list[str], n_all: int, refine_focal: bool,
-         init_pair: tuple[str, ...] = ()) -> dict:
-    """Incremental mapping of ``subset`` of the database's ``n_all`` frames (from ``init_pair`` when given)."""
+         init_pair: tuple[str, ...] = (), priors: dict[str, np.ndarray] | None = None) -> dict:
+    """Incremental mapping of ``subset`` of the database's ``n_all`` frames (from ``init_pair`` when given), the
+    models joined where the mapper broke the frames into overlapping ones (``Config.join_min_common_frames``;
+    ``priors``: the frames' positions, ``_prior_positions``, for that join)."""
     from . import colmap
 
     remove(maps)
     bar = iter(progress(range(len(subset)), "sfm: mapping keyframes" if len(subset) < n_all else "sfm: registering frames"))
     next(bar, None)
-    models = colmap.incremental_map(db, image_dir, maps, map_options(cfg, refine_focal,
-                                                                    tuple(subset) if len(subset) < n_all else (),
-                                                                    init_pair),
-                                    on_image=lambda: next(bar, None))
+    opt = map_options(cfg, refine_focal, tuple(subset) if len(subset) < n_all else (), init_pair)
+    models = colmap.incremental_map(db, image_dir, maps, opt, on_image=lambda: next(bar, None))
     for _ in bar:
         pass
-    return models
+    return _joined(cfg, db, image_dir, maps, opt, len(subset), models, priors or {})
+
+
+def _joined(cfg: Config, db: Path, image_dir: Path, maps: Path, opt, n: int, models: dict, priors: dict) -> dict:
+    """``models`` with the overlapping ones joined and mapped on (``Config.join_min_common_frames``) where the
+    largest leaves frames of the ``n`` out; as they are otherwise."""
+    from dataclasses import replace
+
+    from . import colmap
+
+    rec, _ = colmap.largest(models)
+    if (cfg.join_min_common_frames <= 0 or rec is None or len(models) < 2
+            or rec.num_reg_images() >= cfg.keyframes_min_registered * n):
+        return models
+    joined = colmap.join_overlapping(models, cfg.join_min_common_frames)
+    if joined[0].num_reg_images() <= rec.num_reg_images():
+        return models
+    colmap.write_model(joined[0], maps / "joined_start")
+    sigma = np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m])
+    n_priors = colmap.set_pose_priors(db, priors, sigma)
+    try:
+        full = colmap.MapOptions()  # COLMAP's global adjustment
+        on = colmap.incremental_map(db, image_dir, maps / "joined", replace(
+            opt, prior_position=n_priors > 0, global_ba_iterations=full.global_ba_iterations,
+            global_ba_refinements=full.global_ba_refinements,
+            global_ba_function_tolerance=full.global_ba_function_tolerance), start_from=maps / "joined_start")
+    finally:
+        if not cfg.pose_priors:
+            colmap.set_pose_priors(db, {}, sigma)  # the other mappings read none, as before
+    out, _ = colmap.largest(on)
+    if out is None or out.num_reg_images() <= rec.num_reg_images():
+        return models
+    info(f"  sfm: the mapper left {n - rec.num_reg_images()} of {n} frames out of its largest model: "
+         f"{len(models) - len(joined) + 1} models joined on their shared frames and mapped on "
+         f"({out.num_reg_images()} frames{', GPS as pose priors' if n_priors else ''})")
+    return {0: out, **{k: r for k, r in joined.items() if k}}
 
 
 def adjust_registered(cfg: Config, db: Path, rec, extra: dict, refined: bool) -> int:

@@ -130,6 +130,38 @@ def test_frames_registered_to_the_keyframes_are_adjusted_with_the_model(tiny_cop
     assert abs(e["scale_error_pct"]) <= 2.0 and e["ground_normal_error_deg"] <= 1.0
 
 
+def test_models_the_mapper_broke_apart_are_joined_on_their_shared_frames(tiny_copy, tmp_path):
+    """The mapper's break (a survey's turn in the sweep) provoked by mapping tiny's frames in two parts that share 6
+    frames: parts sharing fewer frames than asked stay apart; joined and mapped on with the GPS as pose priors
+    (``sfm._joined``, as the stage does), every frame is in one model within the camera bar against the truth."""
+    from aatrack_core import manifest as mf
+
+    p = tiny_copy()
+    fr = schema.read_parquet(p.layout.frames, "frames").to_pydict()
+    names = fr["image_name"]
+    db = tmp_path / "matches.db"
+    shutil.copy(max(p.layout.cache("sfm").glob("matches-*.db"), key=lambda d: d.stat().st_mtime), db)
+    image_dir = mf.input_paths(p.manifest, p.layout)[1]
+    cfg = p.config("sfm")
+    parts = {}
+    for k, part in enumerate((names[:24], names[18:])):
+        found = colmap.incremental_map(db, image_dir, tmp_path / f"part{k}", sfm.map_options(cfg, False, tuple(part)))
+        parts[k] = colmap.largest(found)[0]
+    assert [r.num_reg_images() for r in parts.values()] == [24, 22]
+    assert [r.num_reg_images() for r in colmap.join_overlapping(parts, 7).values()] == [24, 22]
+    out = sfm._joined(cfg, db, image_dir, tmp_path / "maps", sfm.map_options(cfg, False), len(names), parts,
+                      sfm._prior_positions(fr))
+    assert len(out) == 1 and out[0].num_reg_images() == 40
+    centres = {n: v["centre"] for n, v in colmap.poses(out[0]).items()}
+    truth = np.array(schema.read_parquet(p.layout.truth / "poses.parquet", "truth_poses").to_pydict()["centre"])
+    S = np.array([centres[n] for n in names])
+    s, R, t = quality.align(S, truth, True)
+    path = np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
+    assert 100 * np.sqrt(np.mean(np.sum((s * S @ R.T + t - truth) ** 2, 1))) / path <= 0.5
+    with colmap.pycolmap.Database.open(str(db)) as d:  # the priors were for the join: the database holds none
+        assert d.num_pose_priors() == 0
+
+
 def test_the_observations_a_registered_frame_adds_are_spread_over_the_image():
     """Half the points crowd one corner: the subset takes every cell's first point before any cell's second, so
     the corner gets no more than its share."""
