@@ -3,8 +3,9 @@
 CPU SIFT with one shared camera (a focal-length prior from the camera's field
 of view), sequential pairs in frame order (only those the keyframes use,
 ``match_plan``), incremental mapping of keyframes (every frame of a sequence
-under 400 frames; ``Config.keyframe_step``) with the other frames registered by
-absolute pose; the largest model is kept and the others are reported. Global SfM (``pycolmap.global_mapping``) was measured and
+under 300 frames; ``Config.keyframe_step``) with the other frames registered by
+absolute pose; models the mapper broke apart are joined on their shared frames
+(``Config.join_min_common_frames``), the largest is kept and the others are reported. Global SfM (``pycolmap.global_mapping``) was measured and
 not kept: on seq0 it mapped in 173 s against incremental mapping's 759 s only
 while it drops tracks seen in more than 100 frames, and that broke an orbit of
 the sweep (camera error 0.39 -> 1.91 % of the path); with those tracks kept its
@@ -208,14 +209,20 @@ class Config:
     (all 887 frames of seq0, same features and matches, side by side), every frame -> step 4: 1.049 -> 0.100 s
     per frame with the registration (10.5x), camera error 0.0175 -> 0.0190 % of the path, focal length +0.13 ->
     +0.10 % off the truth (docs/measurements.md, "Keyframes in SfM")."""
-    min_keyframes: int = 200
-    """... the fewest keyframes ``keyframe_step = 0`` maps. The focal length is refined from the mapped frames
-    alone, and flat ground holds it weakly: mapped from 50 keyframes of the sweep's 200-frame variants (step 4) it
-    landed elsewhere (against the truth, every frame -> keyframes: 5001 -1.3 -> +3.5 %, 5103 +2.7 -> +5.6 %, 5106
-    -2.5 -> +2.0 %, 5000 +0.7 -> +2.6 %), and scale misses of the 2 % bar went 1 -> 4 of 16; a final bundle
-    adjustment with every other frame's inliers added or the GPS as pose priors did not bring it back. 200 is the
-    count the sweep's variants are built and checked with (every frame of 200), so the keyframes of a longer
-    sequence are mapped as those are; a sequence shorter than twice that maps every frame, as before. 100 was
+    min_keyframes: int = 150
+    """... the fewest keyframes ``keyframe_step = 0`` maps: a sequence of 300 frames or more maps keyframes, a
+    shorter one every frame. The focal length is refined from the mapped frames alone, and flat ground holds it
+    weakly: mapped from 50 keyframes of the sweep's 200-frame variants (step 4) it landed elsewhere (against the
+    truth, every frame -> keyframes: 5001 -1.3 -> +3.5 %, 5103 +2.7 -> +5.6 %, 5106 -2.5 -> +2.0 %, 5000 +0.7 ->
+    +2.6 %), and scale misses of the 2 % bar went 1 -> 4 of 16; a final bundle adjustment with every other frame's
+    inliers added or the GPS as pose priors did not bring it back. 150 moves none of the sweep's 300-frame
+    variants (the twelfth sweep, ``aatrack sweep 8 --first-seed 6400 --frames 300``; the six that build mapping
+    every frame, rebuilt from SfM on copies with ``keyframe_step = 2`` in manifests extending theirs): no check
+    passes or fails that did not before on either half (tune 6402, 6404, 6406; held-out 6403, 6405, 6407), camera
+    error worst 0.240 -> 0.246 % of the path, focal length worst 0.53 -> 0.69 % off the truth, scale worst -0.50 ->
+    -0.44 %, and matching and mapping took 243 instead of 509 s over the six. It leaves the sweep's 200-frame
+    variants, seq0 (887 frames, step 4) and seq1 (512, step 2) as they were. 200 before (sequences under 400 frames
+    mapped every frame). 100 was
     measured and not kept: the sweep's 24 variants of the first, sixth and seventh sweeps mapped from 100 keyframes
     (step 2; manifests extending theirs with ``keyframe_step = 2``, ``aatrack build ... --force sfm --until tracks``
     and ``aatrack check`` on copies of the builds; 5002's keyframes did not hold and it mapped every frame) matched

@@ -305,9 +305,9 @@ def test_the_default_keyframe_step_follows_the_frame_count():
     from aatrack_build.sfm import Config, keyframe_step_for
 
     c = Config()
-    assert c.keyframe_step == 0 and c.min_keyframes == 200
-    ns = (3, 40, 200, 398, 399, 512, 796, 797, 887, 5000)
-    assert [keyframe_step_for(c, n) for n in ns] == [1, 1, 1, 1, 2, 2, 2, 4, 4, 16]
+    assert c.keyframe_step == 0 and c.min_keyframes == 150
+    ns = (3, 40, 200, 298, 299, 512, 596, 597, 887, 5000)
+    assert [keyframe_step_for(c, n) for n in ns] == [1, 1, 1, 1, 2, 2, 2, 4, 4, 32]
     assert keyframe_step_for(Config(quadratic_overlap=False), 5000) == 8  # the next 8 frames are matched
     assert keyframe_step_for(Config(overlap=3), 5000) == 4  # pairs lie 1, 2 and 4 frames apart
     assert keyframe_step_for(Config(min_keyframes=10), 40) == 4
