@@ -5,7 +5,8 @@ of view), sequential pairs in frame order (only those the keyframes use,
 ``match_plan``), incremental mapping of keyframes (every frame of a sequence
 under 300 frames; ``Config.keyframe_step``) with the other frames registered by
 absolute pose; models the mapper broke apart are joined on their shared frames
-(``Config.join_min_common_frames``), the largest is kept and the others are reported. Global SfM (``pycolmap.global_mapping``) was measured and
+(``Config.join_min_common_frames``), the largest is kept and the others are
+reported. Global SfM (``pycolmap.global_mapping``) was measured and
 not kept: on seq0 it mapped in 173 s against incremental mapping's 759 s only
 while it drops tracks seen in more than 100 frames, and that broke an orbit of
 the sweep (camera error 0.39 -> 1.91 % of the path); with those tracks kept its
@@ -271,11 +272,11 @@ class Config:
     the frames entering the view in the turn are seen from a metre apart and stay untriangulated, and the model
     of frames 0-143 stopped; three more models held frames 139-166, 152-249 and 230-299. On the stage's matches
     (a throwaway script), joined and mapped on: 300 of 300 frames, camera error 0.32 % of the path (without the
-    priors 0.71 %; with the stage's lighter global adjustment 0.75 %); the stage then builds it, and its check reads
-    0.31 % (the metric camera error, 2.8 % of the altitude, and scale, 2.2 %, miss their bars). Not kept there: COLMAP's absolute-pose
-    bar lowered to 15 inliers at 10 % (one model of frames 0-249, 7.5 % of the path: a wrong registration in the
-    turn); features from the doubled image (first octave -1, 1,670 a frame against 591: one model of 300 frames,
-    9.1 %); the pose priors without the join (the same break)."""
+    priors 0.71 %; with the stage's lighter global adjustment 0.75 %); the stage then builds it, and its check
+    reads 0.31 % (the metric camera error, 2.8 % of the altitude, and scale, 2.2 %, miss their bars). Not kept
+    there: COLMAP's absolute-pose bar lowered to 15 inliers at 10 % (one model of frames 0-249, 7.5 % of the path:
+    a wrong registration in the turn); features from the doubled image (first octave -1, 1,670 a frame against
+    591: one model of 300 frames, 9.1 %); the pose priors without the join (the same break)."""
     keyframes_min_registered: float = 0.98
     """... the check's bar on the registered fraction."""
     seed: int = 0
@@ -374,8 +375,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     def prepare(db: Path) -> int:
         """The camera prior and the pose priors the mapper reads from the database; returns the priors' count."""
         colmap.set_camera(db, cfg.camera_model, camera_params(cfg, W, H, hfov))
-        return colmap.set_pose_priors(db, positions if cfg.pose_priors else {},
-                                      np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m]))
+        return colmap.set_pose_priors(db, positions if cfg.pose_priors else {}, prior_sigma(cfg))
 
     with colmap.log_to(log):
         n_priors = prepare(db)
@@ -801,7 +801,7 @@ def _joined(cfg: Config, db: Path, image_dir: Path, maps: Path, opt, n: int, mod
     if joined[0].num_reg_images() <= rec.num_reg_images():
         return models
     colmap.write_model(joined[0], maps / "joined_start")
-    sigma = np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m])
+    sigma = prior_sigma(cfg)
     n_priors = colmap.set_pose_priors(db, priors, sigma)
     try:
         full = colmap.MapOptions()  # COLMAP's global adjustment
@@ -843,6 +843,11 @@ def map_options(cfg: Config, refine_focal: bool, image_names: tuple[str, ...] = 
         global_ba_function_tolerance=cfg.global_ba_function_tolerance, global_ba_iterations=cfg.global_ba_iterations,
         global_ba_refinements=cfg.global_ba_refinements, ignore_redundant_points=cfg.ignore_redundant_points,
         local_ba_refinements=cfg.local_ba_refinements, local_ba_iterations=cfg.local_ba_iterations)
+
+
+def prior_sigma(cfg: Config) -> np.ndarray:
+    """The pose priors' standard deviations: east, north (``gps_sigma_m``) and altitude (``altitude_sigma_m``)."""
+    return np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.altitude_sigma_m])
 
 
 def _prior_positions(frames: dict) -> dict[str, np.ndarray]:
