@@ -261,8 +261,8 @@ def largest(models: dict[int, pycolmap.Reconstruction]) -> tuple[pycolmap.Recons
 
 def join_overlapping(models: dict[int, pycolmap.Reconstruction], min_common: int) -> dict[int, pycolmap.Reconstruction]:
     """The models joined, largest first, into one where they share at least ``min_common`` registered frames: each is
-    brought into the growing model's frame by the similarity its shared frames' observations agree on (COLMAP's
-    alignment by reprojection), its other frames added at their poses and its points added to the model's, one point
+    brought into the growing model's frame by the similarity its shared frames' poses agree on
+    (``_pose_similarity``), its other frames added at their poses and its points added to the model's, one point
     where both triangulated the same feature. Keyed 0 (the joined model) and on for the models left apart. The
     joined model is not adjusted here: ``incremental_map(start_from=...)`` goes on from it."""
     ranked = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)

@@ -180,12 +180,14 @@ SCENE_EDGE_MARGIN_M = 19.0
 scene's half size grows to keep it there). A pass's view centre runs (frames - 1) / 2 / fps * speed from the
 scene's centre each way, plus its side offset: at the sweep's 200 frames and the fastest draw (6 m/s, 12 m to the
 side) that is 131 m of the scene's 150, so every 200-frame variant keeps its scene; at 300 frames a pass at 5.5 m/s
-started 185 m out, over bare ground beyond the scene's texture, and its first 39 frames found no structure to map."""
+(the twelfth sweep's 6401) had its camera start 192 m from the scene's centre, over bare ground beyond the scene's
+texture, and its first 39 frames were not registered."""
 
 
 def forward_reach_m(cfg: Config) -> float:
     """How far a forward pass's view centre gets from the scene's centre (0 for the other flights, which stay
-    within an orbit's radius or a hover's drift of it)."""
+    within an orbit's radius, a hover's drift or a lawnmower's legs of at most 90 m and its look-ahead of it: at
+    most about 116 m)."""
     if cfg.flight != "forward":
         return 0.0
     return (cfg.frames - 1) / 2 / cfg.fps * cfg.speed_mps + cfg.offset_m
