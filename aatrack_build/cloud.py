@@ -50,7 +50,15 @@ class Config:
     """... or this many times the ground points' expected height noise, when that is larger: a point triangulated
     from cameras a baseline B apart at range Z errs by about Z² σ / (f B) along the ray (σ its reprojection
     error), so a hovering drone (B of a few metres at 55 m range) measures the ground to half a metre, an orbit
-    to centimetres. The noise is the median over the points that lie low in the first fit."""
+    to centimetres. The noise is the median over the points that lie low in the first fit ..."""
+    ransac_max_threshold_m: float = 1.0
+    """... but at most this many metres (at the flight log's altitude scale; without an altitude the distance is
+    not capped): the depth stage calls a point higher than ``depth.Config.min_height_m`` (1 m) above the ground
+    structure, so no such point may support the ground. A hover at 44 m (sweep_6501, 640 x 360, 746 points) had an
+    inlier distance of 2.7 m from its noise: the slab took in the ground and the roofs and canopies 4-11 m up
+    together, the lowest-plane test (points more than twice the distance under it) could not see the ground under
+    the slab, and the plane settled 6 m up (scale 16 % off, 449 ground points dropped as below it). Within 1 m it
+    is the ground (scale 0.4 % off)."""
     ransac_iterations: int = 2000
     max_below_fraction: float = 0.05
     """A plane with more of the points than this under it (by twice the inlier distance) is not the ground (see
@@ -208,8 +216,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     live = status == "kept"
     noise = point_noise(obs, pts, poses, xyz)
     low = np.isfinite(noise) & (np.abs(xyz @ plane0[:3] + plane0[3]) < 0.1 * h_med)
-    threshold = max(cfg.ransac_threshold_frac * h_med, cfg.ransac_noise_k * float(np.median(noise[low]))
-                    if low.sum() >= 10 else 0.0)
+    alt = np.array(frames["altitude_m"], float)[reg]
+    threshold = inlier_distance(cfg, h_med, noise[low], _altitude_scale(alt, h0))
     plane, inl_live = lowest_plane(xyz[live], C, threshold, cfg.ransac_iterations, cfg.seed, cfg.max_below_fraction)
     use = inl_live & np.isfinite(noise[live])
     if use.sum() >= 10:
@@ -219,10 +227,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     if cfg.local_ground and live.sum() >= 10:
         # the plane RANSAC finds is the largest flat patch; on relief that is a hillside's tangent, tilted and off
         # the mean height: the ground frame's z = 0 is re-levelled to the mean plane of the whole ground
-        alt0 = np.array(frames["altitude_m"], float)[reg]
-        hc0 = C @ plane[:3] + plane[3]
-        ok0 = np.isfinite(alt0) & (alt0 > 1.0) & (hc0 > 0)
-        s0 = float(np.median(alt0[ok0] / hc0[ok0])) if ok0.sum() >= 3 else 30.0 / h_med
+        s0 = _altitude_scale(alt, C @ plane[:3] + plane[3])
+        s0 = s0 if np.isfinite(s0) else 30.0 / h_med
         plane, sup, tilt_sigma = level_with_ground(plane, xyz[live], noise[live], s0, threshold, cfg)
         use = sup & np.isfinite(noise[live])
     if cfg.level_horizon and use.sum() >= 10:
@@ -248,9 +254,8 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
                          f"5th-95th percentile; plane inliers {100 * ratio:.1f} %): one plane does not describe this "
                          f"ground, or the model is bent (sfm/report.json: the focal length, and horizon_tilt_rms_deg, a "
                          f"degree or less for a level gimbal camera)")
-    alt = np.array(frames["altitude_m"], float)[reg]
     good = np.isfinite(alt) & (alt > 1.0) & (hc > 0)
-    s_alt = float(np.median(alt[good] / hc[good])) if good.sum() >= 3 else float("nan")
+    s_alt = _altitude_scale(alt, hc)
     alt_res = float(np.sqrt(np.mean((s_alt * hc[good] - alt[good]) ** 2))) if good.sum() >= 3 else float("nan")
     s_guess = s_alt if np.isfinite(s_alt) else 30.0 / h_med
     ground_model = FLAT
@@ -355,6 +360,23 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
          f"from {source} (GPS {scale_gps:.4f}, vehicles {veh['scale']:.4f} from {veh['boxes']} boxes, quartiles "
          f"±{veh['iqr_pct']:.1f} %); GPS residual {gps_res:.2f} m")
     return layout.ground_plane
+
+
+def inlier_distance(cfg: Config, h_med: float, low_noise: np.ndarray, scale: float) -> float:
+    """The ground's inlier distance (model units): ``ransac_threshold_frac`` of the flight height ``h_med``, or
+    ``ransac_noise_k`` times the median expected noise of the points that lie low (``low_noise``, at least 10 of
+    them) when that is larger, at most ``ransac_max_threshold_m`` where ``scale`` (metres per model unit, NaN
+    when unknown) is known."""
+    d = max(cfg.ransac_threshold_frac * h_med,
+            cfg.ransac_noise_k * float(np.median(low_noise)) if len(low_noise) >= 10 else 0.0)
+    return min(d, cfg.ransac_max_threshold_m / scale) if np.isfinite(scale) and scale > 0 else d
+
+
+def _altitude_scale(alt: np.ndarray, heights: np.ndarray) -> float:
+    """Metres per model unit from the flight log's altitudes and the cameras' heights above a plane (model units):
+    the median ratio over the frames with both (NaN with fewer than 3)."""
+    ok = np.isfinite(alt) & (alt > 1.0) & (heights > 0)
+    return float(np.median(alt[ok] / heights[ok])) if ok.sum() >= 3 else float("nan")
 
 
 def point_noise(obs: dict, pts: dict, poses: dict, xyz: np.ndarray) -> np.ndarray:

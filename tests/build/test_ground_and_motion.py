@@ -1,4 +1,4 @@
-"""The ground plane under a canopy layer, and the moving rule against a parked car's jittered boxes."""
+"""The ground plane under a canopy layer and under a noisy hover's structure, and the moving rule against a parked car's jittered boxes."""
 
 from __future__ import annotations
 
@@ -20,6 +20,32 @@ def test_the_ground_is_the_lowest_plane_with_support_not_the_canopy_layer():
     plane, inl = cloud.lowest_plane(xyz, cams, 0.4, 2000, 0, max_below=0.05)
     assert plane[2] > 0.999 and abs(plane[3]) < 0.1
     assert inl[:300].mean() > 0.95 and inl[300:].mean() < 0.01
+
+
+def test_a_noisy_hover_keeps_its_ground_band_under_the_structure():
+    """A hover's cloud (sweep_6501's shape, in metres): ground triangulated to 0.6 m, structure from 1.5 m up (low
+    roofs, canopy edges) and more of it. Its noise alone gives a 2.7 m inlier distance, and that slab takes in
+    structure as ground (on sweep_6501 the plane then settled 6 m up). Capped at 1 m, the depth stage's structure
+    height, no point above 1 m supports the ground."""
+    rng = np.random.default_rng(3)
+    ground = np.column_stack([rng.uniform(-30, 30, (240, 2)), rng.normal(0, 0.6, 240)])
+    roofs = np.column_stack([rng.uniform(-30, 30, (480, 2)), rng.uniform(1.5, 11.0, 480)])
+    xyz = np.vstack([ground, roofs])
+    cams = np.array([[0.0, 0.0, 44.0], [2.0, 0.0, 44.0], [0.0, 2.0, 44.0]])
+    cfg = cloud.Config()
+    low_noise = np.full(200, 1.08)  # the expected noise of the low points: 2.5 x 1.08 = 2.7 m
+    uncapped = cloud.inlier_distance(cfg, 44.0, low_noise, float("nan"))  # no altitude: no metres, no cap
+    assert abs(uncapped - 2.7) < 1e-9
+    _, inl = cloud.lowest_plane(xyz, cams, uncapped, 2000, 0, max_below=cfg.max_below_fraction)
+    assert inl[240:].sum() > 50  # structure taken for ground
+    capped = cloud.inlier_distance(cfg, 44.0, low_noise, 1.0)
+    assert capped == cfg.ransac_max_threshold_m == 1.0
+    assert cloud.inlier_distance(cfg, 44.0, low_noise, 0.5) == 2.0  # 1 m is 2 units at 0.5 m a unit
+    plane, inl = cloud.lowest_plane(xyz, cams, capped, 2000, 0, max_below=cfg.max_below_fraction)
+    assert plane[2] > 0.999 and abs(plane[3]) < 0.2
+    assert not np.any(inl & (xyz[:, 2] > 1.2)) and inl[:240].mean() > 0.85
+    # a quiet cloud's distance is its own, under the cap
+    assert abs(cloud.inlier_distance(cfg, 44.0, np.full(200, 0.2), 1.0) - 0.5) < 1e-9
 
 
 def test_weighted_refinement_trusts_the_well_triangulated_points():
