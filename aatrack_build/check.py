@@ -63,7 +63,7 @@ class Config:
 
 
 FIGURES = {"registered fraction", "mean reprojection error px", "plane inlier ratio", "plane inlier rms m",
-           "depth coverage (worst frame)", "moving tracks"}
+           "local ground off its plane m", "depth coverage (worst frame)", "moving tracks"}
 """Checks of a figure against a limit, not of an artifact's integrity."""
 
 
@@ -161,6 +161,14 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         lim = cfg.max_plane_rms_frac * r
         c.add("plane inlier rms m", plane["inlier_rms_m"] <= lim, plane["inlier_rms_m"], round(lim, 3),
               f"{100 * cfg.max_plane_rms_frac:g} % of the median range to the ground along the view, {r:.1f} m")
+        if "ground_relief_m" in plane and "ransac_threshold_m" in plane:
+            lo, hi = plane["ground_relief_m"]
+            off = max(lo, -hi, 0.0)
+            c.add("local ground off its plane m", off <= plane["ransac_threshold_m"], off,
+                  round(plane["ransac_threshold_m"], 3),
+                  f"the height field's 5th-95th percentile heights {lo:+.2f} to {hi:+.2f} m should straddle the plane "
+                  f"(its mean) within the inlier distance; wholly off it, the plane and the field disagree: a bent "
+                  f"model (sfm/report.json: the focal length) or a plane that is not the ground")
     if di is not None and po is not None:
         c.add("depth for every registered frame", di["has_depth"] == po["registered"], int(sum(di["has_depth"])),
               int(sum(po["registered"])))

@@ -67,6 +67,19 @@ def test_depth_map_of_the_wrong_size_fails_the_check(damaged, cli):
     assert f.name in bad["detail"]
 
 
+def test_a_local_ground_wholly_off_its_plane_fails_the_check(damaged, cli):
+    """A hover's bent model (sweep_5522: its focal length fixed at the nominal, 1.5 % off) had its height field 2.15-2.30 m under
+    the plane it was levelled on, with the plane's inliers within 1 m: the two fits disagree."""
+    p = damaged / "tiny" / "ground_plane.json"
+    g = json.loads(p.read_text())
+    assert g["ground_relief_m"][0] <= 0 <= g["ground_relief_m"][1]  # as built: the field straddles its plane
+    g.update(ground_relief_m=[-2.30, -2.15], ransac_threshold_m=1.0)
+    p.write_text(json.dumps(g))
+    q = _fails(cli, damaged, "local ground off its plane m = 2.15")
+    bad = [c for c in q["checks"] if c["check"] == "local ground off its plane m"][0]
+    assert bad["limit"] == 1.0 and "-2.30 to -2.15" in bad["detail"]
+
+
 def test_track_row_outside_the_image_fails_the_check(damaged, cli):
     p = damaged / "tiny" / "tracks.parquet"
     t = pq.read_table(p).to_pydict()
