@@ -68,8 +68,8 @@ def test_depth_map_of_the_wrong_size_fails_the_check(damaged, cli):
 
 
 def test_a_local_ground_wholly_off_its_plane_fails_the_check(damaged, cli):
-    """A hover's bent model (sweep_5522: its focal length fixed at the nominal, 1.5 % off) had its height field 2.15-2.30 m under
-    the plane it was levelled on, with the plane's inliers within 1 m: the two fits disagree."""
+    """A hover's bent model (sweep_5522: its focal length fixed at the nominal, 1.5 % off) had its height field
+    2.15-2.30 m under the plane it was levelled on, with the plane's inliers within 1 m: the two fits disagree."""
     p = damaged / "tiny" / "ground_plane.json"
     g = json.loads(p.read_text())
     assert g["ground_relief_m"][0] <= 0 <= g["ground_relief_m"][1]  # as built: the field straddles its plane

@@ -1,4 +1,5 @@
-"""The ground plane under a canopy layer and under a noisy hover's structure, and the moving rule against a parked car's jittered boxes."""
+"""The ground plane under a canopy layer and under a noisy hover's structure, and the moving rule against a parked
+car's jittered boxes."""
 
 from __future__ import annotations
 
