@@ -26,6 +26,7 @@ import json
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -610,7 +611,9 @@ def _class_boxes(ids: np.ndarray, det: dict, cams: Cameras, cut: np.ndarray) -> 
 
 
 def box_colours(frames: dict, det: dict, image_dir: Path) -> np.ndarray:
-    """Mean CIELAB colour of the central half of every box (one decode per frame)."""
+    """Mean CIELAB colour of the central half of every box (one decode per frame; only the boxes' pixels are
+    scaled to L in 0-100 and a, b round 0: the conversion is per pixel, so the means are those of the whole frame
+    converted, at a tenth of the arithmetic)."""
     import cv2
 
     out = np.zeros((len(det["frame"]), 3))
@@ -618,15 +621,15 @@ def box_colours(frames: dict, det: dict, image_dir: Path) -> np.ndarray:
     for i, f in enumerate(det["frame"]):
         by_frame.setdefault(f, []).append(i)
     for f, ids in progress(sorted(by_frame.items()), "box colours"):
-        im = cv2.imread(str(image_dir / frames["image_name"][f]))
-        lab = cv2.cvtColor(im, cv2.COLOR_BGR2Lab).astype(np.float32)
-        lab[..., 0] *= 100 / 255
-        lab[..., 1:] -= 128
+        lab8 = cv2.cvtColor(cv2.imread(str(image_dir / frames["image_name"][f])), cv2.COLOR_BGR2Lab)
         for i in ids:
             x, y, w, h = det["x"][i], det["y"][i], det["w"][i], det["h"][i]
             x0, y0 = int(x + w / 4), int(y + h / 4)
             x1, y1 = max(int(x + 3 * w / 4), x0 + 1), max(int(y + 3 * h / 4), y0 + 1)
-            out[i] = lab[y0:y1, x0:x1].reshape(-1, 3).mean(0)
+            lab = lab8[y0:y1, x0:x1].astype(np.float32)
+            lab[..., 0] *= 100 / 255
+            lab[..., 1:] -= 128
+            out[i] = lab.reshape(-1, 3).mean(0)
     return out
 
 
@@ -927,6 +930,7 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
     passers = [(frs[k], smooth[k]) for k in range(len(groups)) if moved[k]]
     stationary, kept, waiting = [], 0, 0
     per_frame_rows: dict[int, list[int]] = {}
+    plans: list[_Plan] = []
     for ids, fr, sm, (extent, sp), own in progress(list(zip(groups, frs, smooth, motion, moved)), "linking tracks"):
         c = int(np.bincount(cls[ids]).argmax())
         lane = None
@@ -966,13 +970,9 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
         ratio = {f: boxes[i][2] * boxes[i][3] / max(_clip(exp[f][0], W, H)[2] * _clip(exp[f][0], W, H)[3], 1e-6)
                  for f, i in det_at.items() if f in exp}
         usual = float(np.percentile(list(ratio.values()), 75)) if ratio else 1.0
-        # hidden fraction per frame (structure in front of the cuboid), smoothed over a few frames: occlusion by
-        # static structure comes and goes gradually, a one-frame blip is the refit's noise
-        hidden = np.array([occluded_fraction(depth, cams, int(f), path[k], yaw[k], dims, cfg,
-                                             boxes[det_at[int(f)]] if int(f) in det_at else None)
-                           if cams.ok[int(f)] else np.nan for k, f in enumerate(allf)])
-        if cfg.depth_smooth_frames > 1:
-            hidden = _moving_median(allf, hidden, cfg.depth_smooth_frames // 2)
+        plans.append(_Plan(tid, c, ids, fr, allf, path, yaw, dims, det_at, gap_len, exp, ratio, usual))
+    for (tid, c, ids, fr, allf, path, yaw, dims, det_at, gap_len, exp, ratio, usual), hidden in zip(
+            plans, hidden_fractions(plans, depth, cams, boxes, cfg)):
         for k, f in enumerate(allf):
             f = int(f)
             if not cams.ok[f]:
@@ -1027,6 +1027,41 @@ def run(cfg: Config, layout: Layout, m: mf.Manifest) -> Path:
          f"{len(stationary)} stationary dropped; "
          f"{report['rows']} rows, {report['interpolated_rows']} interpolated, {report['occluded_rows']} occluded")
     return layout.tracks
+
+
+class _Plan(NamedTuple):
+    """A kept track before its rows: its identity and class, detections, frames, ground path and headings, the
+    boxes expected on that path and how the detected boxes compare with them."""
+    tid: int
+    c: int
+    ids: list[int]
+    fr: np.ndarray
+    allf: np.ndarray
+    path: np.ndarray
+    yaw: np.ndarray
+    dims: tuple
+    det_at: dict
+    gap_len: np.ndarray
+    exp: dict
+    ratio: dict
+    usual: float
+
+
+def hidden_fractions(plans: list[_Plan], depth: DepthMaps, cams: Cameras, boxes: np.ndarray,
+                     cfg: Config) -> list[np.ndarray]:
+    """Each track's hidden fraction per frame (structure in front of its cuboid, ``occluded_fraction``), smoothed
+    over a few frames: occlusion by static structure comes and goes gradually, a one-frame blip is the refit's
+    noise. Evaluated frame by frame across the tracks, so each frame's depth map is read once: track by track, a
+    map was read again for every track through it (3,830 reads of seq0's 887 maps); the fractions are the same."""
+    out = [np.full(len(P.allf), np.nan) for P in plans]
+    todo = sorted((int(f), n, k) for n, P in enumerate(plans) for k, f in enumerate(P.allf) if cams.ok[int(f)])
+    for f, n, k in progress(todo, "hidden fractions"):
+        P = plans[n]
+        out[n][k] = occluded_fraction(depth, cams, f, P.path[k], P.yaw[k], P.dims, cfg,
+                                      boxes[P.det_at[f]] if f in P.det_at else None)
+    if cfg.depth_smooth_frames > 1:
+        out = [_moving_median(P.allf, h, cfg.depth_smooth_frames // 2) for P, h in zip(plans, out)]
+    return out
 
 
 def moves(fr: np.ndarray, extent: float, sp: np.ndarray, fps: float, cfg: Config) -> bool:

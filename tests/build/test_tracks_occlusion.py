@@ -2,7 +2,8 @@
 
 A nadir camera 50 m above a car (4.4 m long, along x); a wall of structure 10 m above the ground covers every
 pixel left of the principal point (ground x < 0), so exactly the car's half with x < 0 is hidden. Stitching's veto
-on a band of canopy seen by the same camera.
+on a band of canopy seen by the same camera. The fractions evaluated frame by frame across tracks, and the boxes'
+colours.
 """
 
 import dataclasses
@@ -134,3 +135,52 @@ def test_a_car_behind_structure_longer_than_the_stitching_gap_is_joined_not_one_
     # a car standing at the band's far side is not the one that drove under it
     xy[b] = [10.5, 0.0]
     assert not stitched(cfg, veto)
+
+
+def test_hidden_fractions_frame_by_frame_are_the_track_by_track_ones():
+    """The stage evaluates every track's hidden fractions frame by frame across the tracks (each depth map read
+    once); they equal each track's own, frame after frame, smoothed the same way. Two cars cross the wall in
+    overlapping frames, one with detection boxes; frame 3 is not registered."""
+    n = 6
+    poses = {"registered": [True] * n, "qvec": [[0.0, 1.0, 0.0, 0.0]] * n, "tvec": [[0.0, 0.0, 50.0]] * n,
+             "fx": [500.0] * n, "fy": [500.0] * n, "cx": [W / 2] * n, "cy": [H / 2] * n}
+    poses["registered"][3] = False
+    cams = tracks.Cameras(poses)
+    depth, cfg = _Depth(True), tracks.Config()
+    boxes = np.array([[W / 2 - 10, H / 2 - 10, 30.0, 20.0], [W / 2, H / 2 - 10, 25.0, 20.0]])
+    plans = []
+    for tid, (f0, f1, x0, det_at) in enumerate([(0, 5, -4.0, {}), (1, 4, 3.0, {1: 0, 4: 1})]):
+        allf = np.arange(f0, f1 + 1)
+        path = np.column_stack([np.linspace(x0, -x0 * 1.5, len(allf)), np.zeros(len(allf))])
+        plans.append(tracks._Plan(tid, 1, list(det_at.values()), allf, allf, path, np.zeros(len(allf)), DIMS,
+                                  det_at, np.zeros(len(allf), int), {}, {}, 1.0))
+    got = tracks.hidden_fractions(plans, depth, cams, boxes, cfg)
+    for P, h in zip(plans, got):
+        own = np.array([tracks.occluded_fraction(depth, cams, int(f), P.path[k], 0.0, DIMS, cfg,
+                                                 boxes[P.det_at[int(f)]] if int(f) in P.det_at else None)
+                        if cams.ok[int(f)] else np.nan for k, f in enumerate(P.allf)])
+        own = tracks._moving_median(P.allf, own, cfg.depth_smooth_frames // 2)
+        assert np.array_equal(h, own, equal_nan=True)
+        assert np.nanmax(h) > 0.3 and np.nanmin(h) < 0.1  # the car does cross the wall's edge
+
+
+def test_box_colours_are_the_means_of_the_whole_frame_in_lab(tmp_path):
+    """The boxes' mean colours, converted box by box, equal those of the whole frame converted to CIELAB (L in
+    0-100, a and b round 0), boxes at the image's edges and of one pixel included."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    im = rng.integers(0, 256, (90, 160, 3)).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), im)
+    det = {"frame": [0] * 5, "x": [0.0, 150.3, 40.7, 10.0, 0.0], "y": [0.0, 80.2, 33.3, 70.0, 0.0],
+           "w": [12.0, 9.7, 50.2, 1.0, 160.0], "h": [8.0, 9.8, 20.9, 1.0, 90.0]}
+    got = tracks.box_colours({"image_name": ["a.png"]}, det, tmp_path)
+    lab = cv2.cvtColor(im, cv2.COLOR_BGR2Lab).astype(np.float32)
+    lab[..., 0] *= 100 / 255
+    lab[..., 1:] -= 128
+    for i in range(5):
+        x, y, w, h = (det[k][i] for k in ("x", "y", "w", "h"))
+        x0, y0 = int(x + w / 4), int(y + h / 4)
+        x1, y1 = max(int(x + 3 * w / 4), x0 + 1), max(int(y + 3 * h / 4), y0 + 1)
+        assert np.array_equal(got[i], lab[y0:y1, x0:x1].reshape(-1, 3).mean(0))
+    assert np.abs(got[:, 1:]).max() < 128 and 0 < got[4, 0] < 100
