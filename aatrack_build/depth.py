@@ -113,8 +113,14 @@ class Config:
     """Only cells within this many pixels of a built edge may change label (GrabCut decides there, its colour
     models learnt from the frame's sure structure and sure background): a real edge moves by a few pixels, a
     whole canopy or roof is not invented or erased."""
-    refine_iterations: int = 3
-    """GrabCut iterations per frame."""
+    refine_iterations: int = 2
+    """GrabCut iterations per frame. GrabCut took 91-95 ms of a seq0 frame's baking with 3 iterations, 69-70 with
+    2 and 48-50 with 1 (15 frames, one process). Depth and tracks rerun on 24 sweep builds (the thirteenth sweep's
+    8, 16 hovers of earlier seeds) and seq0/seq1, 3 -> 2: no bar passes or fails that did not; occlusion F1 median tune
+    half 0.928 -> 0.927, held-out 0.899 -> 0.898, ground marked as structure 0.336 -> 0.337 % and 0.543 ->
+    0.545 %; seq0 0.906 -> 0.907, seq1 0.890 -> 0.890. With 1 the ground marked as structure rose on 22 of the 24
+    (6599 2.87 -> 3.29 %, over its bar) and the tune half's mean occlusion F1 fell 0.856 -> 0.851
+    (docs/measurements.md, "GrabCut in two iterations")."""
     workers: int = 0
     """Baking processes; 0 = one per core (at most 2) for 150 frames or more, 1 for fewer. Each frame's map is
     the same bytes whichever process bakes it. A second process pays where a core is free: a sequence built alone,
