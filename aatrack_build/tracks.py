@@ -613,7 +613,7 @@ def _class_boxes(ids: np.ndarray, det: dict, cams: Cameras, cut: np.ndarray) -> 
 def box_colours(frames: dict, det: dict, image_dir: Path) -> np.ndarray:
     """Mean CIELAB colour of the central half of every box (one decode per frame; only the boxes' pixels are
     scaled to L in 0-100 and a, b round 0: the conversion is per pixel, so the means are those of the whole frame
-    converted, at a tenth of the arithmetic)."""
+    converted; seq0's colours took 6.4 s against 16.7 s converting whole frames, timed side by side under load)."""
     import cv2
 
     out = np.zeros((len(det["frame"]), 3))
@@ -1051,8 +1051,9 @@ def hidden_fractions(plans: list[_Plan], depth: DepthMaps, cams: Cameras, boxes:
                      cfg: Config) -> list[np.ndarray]:
     """Each track's hidden fraction per frame (structure in front of its cuboid, ``occluded_fraction``), smoothed
     over a few frames: occlusion by static structure comes and goes gradually, a one-frame blip is the refit's
-    noise. Evaluated frame by frame across the tracks, so each frame's depth map is read once: track by track, a
-    map was read again for every track through it (3,830 reads of seq0's 887 maps); the fractions are the same."""
+    noise. Evaluated frame by frame across the tracks, so each frame's depth map is read once: track by track, the
+    maps' 8-frame cache missed on nearly every one of seq0's 3,830 evaluations (887 maps); the fractions are the
+    same."""
     out = [np.full(len(P.allf), np.nan) for P in plans]
     todo = sorted((int(f), n, k) for n, P in enumerate(plans) for k, f in enumerate(P.allf) if cams.ok[int(f)])
     for f, n, k in progress(todo, "hidden fractions"):
